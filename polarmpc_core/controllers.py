@@ -14,6 +14,13 @@ Near-target rules (SPEC §7), a small state machine:
 * ``"stop"``: ``v = omega = 0``. Re-engages only when ``rho > 2 rho_stop`` or
   ``|theta'| > 2 theta_stop``.
 
+While the robot stands still (``"rotate"`` and ``"stop"``), its position cannot change, so
+the measured positions of the last :data:`HOLD_WINDOW` samples are averaged (and, in
+``"stop"``, the headings too) before the rules are applied. Without this, 2 mm of
+measurement noise pushes the measured ``rho`` over ``2 rho_rot`` every few seconds and the
+MPC re-engages on a bearing that is pure noise (measured: heading excursions of 0.5 rad
+and runs that end outside the convergence region).
+
 Safe fallback (SPEC §7): when the gain solver raises, reports failure, or returns
 non-finite gains or gains that break the stability constraints or the gain box, the step
 uses the previous step's gains, else ``config.default_gains``, else stops; every such
@@ -26,6 +33,7 @@ from __future__ import annotations
 import abc
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Literal, Protocol
 
@@ -39,6 +47,8 @@ from .polar import FORWARD, PolarError, _polar
 __all__ = ["Command", "Controller", "PolarMPC", "ConstantGain", "NearTargetMode", "make_controller"]
 
 NearTargetMode = Literal["mpc", "rotate", "stop"]
+#: Samples averaged while the robot stands still (see the module docstring).
+HOLD_WINDOW = 16
 SolveFn = Callable[[np.ndarray, MPCConfig, object], GainResult]
 
 
@@ -120,7 +130,38 @@ class _PolarController(abc.ABC):
         self._case: int | None = None
         self._gains: np.ndarray | None = None
         self._last: GainResult | None = None
+        self._hold_xy: deque[tuple[float, float]] | None = None
+        self._hold_th: deque[tuple[float, float]] | None = None
         self.fallbacks = 0
+
+    def _estimate(self, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The pose the rules see: ``p``, or a window mean while the robot stands still."""
+        if self._hold_xy is None:
+            return p
+        self._hold_xy.append((p[0], p[1]))
+        n = len(self._hold_xy)
+        x = sum(q[0] for q in self._hold_xy) / n
+        y = sum(q[1] for q in self._hold_xy) / n
+        th = p[2]
+        if self._hold_th is not None:
+            self._hold_th.append((math.cos(p[2]), math.sin(p[2])))
+            c = sum(q[0] for q in self._hold_th)
+            s = sum(q[1] for q in self._hold_th)
+            # Keep the measurement's winding so that heading stays continuous.
+            th = p[2] + math.atan2(math.sin(math.atan2(s, c) - p[2]), math.cos(math.atan2(s, c) - p[2]))
+        return (x, y, th)
+
+    def _update_hold(self, p: tuple[float, float, float], prev_mode: NearTargetMode) -> None:
+        if self._mode == "mpc":
+            self._hold_xy = self._hold_th = None
+            return
+        if self._hold_xy is None:
+            self._hold_xy = deque([(p[0], p[1])], maxlen=HOLD_WINDOW)
+        if self._mode == "stop":
+            if prev_mode != "stop" or self._hold_th is None:
+                self._hold_th = deque([(math.cos(p[2]), math.sin(p[2]))], maxlen=HOLD_WINDOW)
+        else:
+            self._hold_th = None
 
     # -- the law ----------------------------------------------------------------------------
     def _next_mode(self, rho: float, theta_p: float) -> NearTargetMode:
@@ -173,9 +214,13 @@ class _PolarController(abc.ABC):
         p = as_pose(pose, "pose")
         t = as_pose(target, "target")
         c = self.config
-        e = PolarError(*_polar(*p, *t, None, self._case, c.switch_hysteresis))
+        est = self._estimate(p)
+        e = PolarError(*_polar(*est, *t, None, self._case, c.switch_hysteresis))
         self._case = e.case
-        self._mode = self._next_mode(e.rho, e.theta_p)
+        prev_mode, self._mode = self._mode, self._next_mode(e.rho, e.theta_p)
+        self._update_hold(p, prev_mode)
+        if self._mode == "mpc" and est is not p:
+            e = PolarError(*_polar(*p, *t, None, self._case, c.switch_hysteresis))
         gains = self._gains if self._gains is not None else np.array(c.default_gains)
         if self._mode == "stop":
             return Command(0.0, 0.0, gains, e.case, "stop", "stopped", error=e)

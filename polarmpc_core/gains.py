@@ -520,7 +520,7 @@ def solve_exact(
     warm_start: object = None,
     *,
     grid: Sequence[int] = _GRID_SIZE,
-    n_polish: int = 3,
+    n_polish: int = 5,
 ) -> GainResult:
     """Globally optimal gains over the feasible set of SPEC §5.
 
