@@ -18,6 +18,7 @@ The public API is re-exported here; one module per concept:
 from __future__ import annotations
 
 from .config import DEFAULT_GAINS, MPCConfig
+from .evaluate import Evaluation, evaluate
 from .controllers import Command, ConstantGain, Controller, PolarMPC, make_controller
 from .gains import GainResult, cost, is_feasible, residual_jacobian, residuals, solve_gains
 from .kinematics import rk4_step, unicycle, wrap_angle
@@ -55,4 +56,6 @@ __all__ = [
     "load_scenarios",
     "Trajectory",
     "simulate",
+    "Evaluation",
+    "evaluate",
 ]

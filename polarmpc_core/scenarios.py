@@ -79,6 +79,9 @@ def parse_scenarios(data: Any, source: str = "<data>") -> ScenarioSet:
     extra = sorted(str(k) for k in data if k not in ("cases", "config", "description", "name"))
     if extra:
         raise ValueError(f"{source}: unknown top-level field(s) {', '.join(extra)}; allowed: cases, config, description, name")
+    for key in ("description", "name"):
+        if key in data and not isinstance(data[key], str):
+            raise ValueError(f"{source}: top-level '{key}' must be a string, got {type(data[key]).__name__}")
     cases = data.get("cases")
     if not isinstance(cases, list) or not cases:
         raise ValueError(f"{source}: 'cases' must be a non-empty list")
@@ -126,8 +129,12 @@ def builtin_sets() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".json"))
 
 
-def read_json_file(path: str | Path, what: str = "file") -> Any:
-    """Read a bounded-size JSON file; NaN/Infinity literals and bad JSON raise ValueError."""
+def read_json_file(path: str | Path, what: str = "file", *, constants: bool = False) -> Any:
+    """Read a bounded-size JSON file; bad JSON raises ValueError.
+
+    NaN/Infinity literals raise ValueError too, unless ``constants`` is true (see
+    :func:`loads_json`).
+    """
     p = Path(path)
     try:
         size = p.stat().st_size
@@ -141,17 +148,21 @@ def read_json_file(path: str | Path, what: str = "file") -> Any:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"cannot read {what} {str(path)!r}: {exc}") from None
-    return loads_json(text, f"{what} {str(path)!r}")
+    return loads_json(text, f"{what} {str(path)!r}", constants=constants)
 
 
-def loads_json(text: str, where: str) -> Any:
-    """``json.loads`` that refuses NaN/Infinity and reports errors as ValueError."""
+def loads_json(text: str, where: str, *, constants: bool = False) -> Any:
+    """``json.loads`` that reports errors as ValueError.
+
+    NaN/Infinity literals are refused, unless ``constants`` is true: then they decode to
+    non-finite floats, which the caller must reject with a message naming the field.
+    """
 
     def reject(name: str) -> Any:
         raise ValueError(f"{where} contains {name}, which is not a finite number")
 
     try:
-        return json.loads(text, parse_constant=reject)
+        return json.loads(text, parse_constant=float if constants else reject)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{where} is not valid JSON: {exc}") from None
     except RecursionError:
@@ -171,4 +182,5 @@ def load_scenarios(source: str | Path) -> ScenarioSet:
     if not s.endswith(".json") and s in builtin_sets() and not Path(s).exists():
         text = (resources.files("polarmpc_core") / "data" / f"{s}.json").read_text(encoding="utf-8")
         return parse_scenarios(loads_json(text, f"built-in set {s!r}"), s)
-    return parse_scenarios(read_json_file(s, "scenario file"), s)
+    # NaN literals are decoded so that the validator's error names the case and the field.
+    return parse_scenarios(read_json_file(s, "scenario file", constants=True), s)
