@@ -153,7 +153,10 @@ def test_invalid_scenarios() -> None:
 
 def test_parallel_without_fork(monkeypatch: pytest.MonkeyPatch) -> None:
     # What a multi-threaded caller (the app) gets: workers that import the package afresh.
-    import polarmpc_core.evaluate as ev
+    import importlib
+
+    # The package re-exports the function `evaluate`, which shadows the module attribute.
+    ev = importlib.import_module("polarmpc_core.evaluate")
 
     monkeypatch.setattr(ev, "_start_method", lambda: "spawn")
     kwargs = dict(solver="constant", duration=2.0, noise_pos=0.002, seed=11, progress=False)
