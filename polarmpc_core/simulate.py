@@ -16,7 +16,7 @@ from .controllers import Command, Controller
 from .kinematics import as_pose, rk4_step, wrap_angle
 from .polar import _polar
 
-__all__ = ["Trajectory", "simulate", "CSV_COLUMNS"]
+__all__ = ["Trajectory", "simulate", "advance_interval", "CSV_COLUMNS"]
 
 CSV_COLUMNS = (
     "t", "x", "y", "theta", "v", "w", "rho", "alpha", "beta", "theta_p",
@@ -257,7 +257,7 @@ def simulate(
                      cmd.solve_time, cmd.status, cmd.fallback))
         if k == n:
             break
-        p = _advance(controller, p, target, cmd, off, mode, sub, h)
+        p = advance_interval(controller, p, target, cmd, off, mode, sub, h)
 
     inputs = np.array([[r[0], r[1]] for r in rows])
     return Trajectory(
@@ -284,7 +284,7 @@ def simulate(
     )
 
 
-def _advance(
+def advance_interval(
     controller: Controller,
     p: tuple[float, float, float],
     target: tuple[float, float, float],
@@ -294,7 +294,27 @@ def _advance(
     sub: int,
     h: float,
 ) -> tuple[float, float, float]:
-    """Integrate one sampling interval with RK4 substeps."""
+    """Integrate one sampling interval of ``cmd`` with RK4 substeps (as :func:`simulate` does).
+
+    Parameters
+    ----------
+    controller : Controller
+        Evaluates the feedback at the RK4 stages in continuous mode.
+    p, target : tuple of float
+        True pose at the start of the interval and the active target.
+    cmd : Command
+        The command computed at the start of the interval.
+    off : sequence of 3 float
+        Measurement-noise offset held over the interval (zeros for none).
+    mode : {"continuous", "zoh"}
+    sub : int
+        Substeps; ``h`` is their length (``T / sub``).
+
+    Returns
+    -------
+    tuple of float
+        The true pose at the end of the interval.
+    """
     if cmd.mode == "stop" or (mode == "zoh" and cmd.v == 0.0 and cmd.w == 0.0):
         return p  # zero input: the pose is exactly unchanged
     if mode == "zoh":

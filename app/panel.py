@@ -1,0 +1,347 @@
+"""Tuning panel and run controls: callbacks turn browser values into validated requests.
+
+Every callback follows the same rule: read the value viser stored, validate and clamp it
+on the server (:mod:`app.validate`), write the clamped value back when it differs (so
+every tab shows what is used), and :meth:`~app.state.AppLoop.submit` a request. A value
+that cannot be used (NaN, inf, an unknown option, a malformed gizmo pose) is reverted to
+the last accepted one and the sender gets a notification. Nothing raises out of a
+callback.
+
+Writes made by the app itself (the loop syncing the GUI to its state, or a callback
+writing a clamped value back) happen with a thread-local guard set: viser runs update
+callbacks synchronously on server-side assignment, and those echoes must not turn into
+requests. A value assigned server-side by anyone else goes through validation like a
+client's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from typing import Any, Callable, Iterator, Sequence
+
+import viser
+
+from polarmpc_core import MPCConfig
+
+from .geometry import Pose
+from .presets import PARAM_SPECS, SOLVER_NAMES, Preset, SolverName
+from .scene import GizmoKey, place_gizmo
+from .state import (
+    AddTarget,
+    RemoveTarget,
+    Request,
+    ResetRun,
+    SetConfig,
+    SetGhosts,
+    SetParam,
+    SetPose,
+    SetSolver,
+    SetSpeed,
+    StepOnce,
+    TogglePlay,
+)
+from .validate import NumberSpec, Rejected, choice, planar_pose
+
+__all__ = ["ControlPanel", "CUSTOM_PRESET", "SPEED_SPEC", "MODES", "GHOST_KINDS"]
+
+_log = logging.getLogger(__name__)
+
+CUSTOM_PRESET = "custom"
+SPEED_SPEC = NumberSpec(0.25, 10.0, 0.25)
+MODES: tuple[str, ...] = ("continuous", "zoh")
+GHOST_KINDS: tuple[str, ...] = ("rollout", "model")
+
+# (label, hint) of each numeric parameter.
+_LABELS: dict[str, tuple[str, str]] = {
+    "Q0": ("Q ρ", "State weight on the distance ρ (diagonal of Q)."),
+    "Q1": ("Q α", "State weight on α, the bearing of the target seen from the robot."),
+    "Q2": ("Q β", "State weight on β, the remaining heading error at arrival."),
+    "R0": ("R v", "Input weight on the linear speed v (diagonal of R, > 0)."),
+    "R1": ("R ω", "Input weight on the angular speed ω (diagonal of R, > 0)."),
+    "N": ("N (horizon)", "Prediction horizon in samples."),
+    "T": ("T [s]", "Sampling time: gains are re-optimised every T seconds."),
+    "v_max": ("v max [m/s]", "Linear speed limit."),
+    "w_max": ("ω max [rad/s]", "Angular speed limit."),
+    "eps": ("ε (margin)", "Stability margin of the gain constraints: kρ ≥ ε, kβ ≤ −ε, kα − kρ ≥ ε."),
+    "k_max": ("k max (gain box)", "Gain box |k| ≤ k_max; must stay above the default gains (3, 8, −1.5)."),
+}
+
+
+def _config_values(config: MPCConfig) -> dict[str, float | int]:
+    return {
+        "Q0": float(config.Q[0, 0]), "Q1": float(config.Q[1, 1]), "Q2": float(config.Q[2, 2]),
+        "R0": float(config.R[0, 0]), "R1": float(config.R[1, 1]),
+        "N": int(config.N), "T": float(config.T), "v_max": float(config.v_max), "w_max": float(config.w_max),
+        "eps": float(config.eps), "k_max": float(config.k_max),
+    }
+
+
+class ControlPanel:
+    """The GUI: run controls, readout, tuning sliders, advanced settings.
+
+    Args:
+        server: The viser server.
+        submit: Where requests go (``AppLoop.submit``).
+        presets: Presets for the dropdown.
+        defaults: Configuration and solver of "Reset to defaults".
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        submit: Callable[[Request], None],
+        presets: Sequence[Preset],
+        defaults: tuple[MPCConfig, SolverName],
+    ) -> None:
+        self._server = server
+        self._submit_fn = submit
+        self._presets = {p.name: p for p in presets}
+        self._defaults = defaults
+        self._local = threading.local()
+        self._lock = threading.RLock()  # serialises validate -> write back -> submit
+        self._last: dict[str, Any] = {}
+        self._last_pose: dict[GizmoKey, Pose] = {}
+        config, solver = defaults
+        gui = server.gui
+
+        with gui.add_folder("Run"):
+            self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY, color="green",
+                                       hint="Drive the robot from where it is, in real time × speed.")
+            self.step = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT,
+                                       hint="Pause and advance exactly one sample T.")
+            self.reset = gui.add_button("Reset to start", icon=viser.Icon.PLAYER_SKIP_BACK,
+                                        hint="Put the robot back on the start pose.")
+            self.speed = gui.add_slider("Speed ×", SPEED_SPEC.lo, SPEED_SPEC.hi, SPEED_SPEC.step, 1.0,
+                                        marks=(0.25, 1.0, 5.0, 10.0), hint="Playback speed, multiple of real time.")
+            self.add_target = gui.add_button("Add target", icon=viser.Icon.MAP_PIN_PLUS,
+                                             hint="Append a target; the robot visits them in order (paper Fig. 12).")
+            self.remove_target = gui.add_button("Remove last target", icon=viser.Icon.MINUS, disabled=True)
+        with gui.add_folder("Status"):
+            self.status = gui.add_markdown("*starting…*")
+        with gui.add_folder("Tuning"):
+            names = tuple(self._presets) + (CUSTOM_PRESET,)
+            self.preset = gui.add_dropdown("Preset", names, initial_value=self._preset_name(config, solver),
+                                           hint="Load a configuration from assets/presets/.")
+            self.solver = gui.add_dropdown("Solver", SOLVER_NAMES, initial_value=solver,
+                                           hint="exact: global optimum; qp: convexified CVXPY/Clarabel; "
+                                                "constant: fixed Siegwart gains.")
+            self.mode = gui.add_dropdown("Mode", MODES, initial_value=config.mode,
+                                         hint="continuous: feedback evaluated continuously with gains held "
+                                              "(paper); zoh: input computed every T and held.")
+            values = _config_values(config)
+            self.params: dict[str, viser.GuiSliderHandle | viser.GuiNumberHandle] = {}
+            for key in ("Q0", "Q1", "Q2", "R0", "R1", "N", "T", "v_max", "w_max"):
+                spec = PARAM_SPECS[key]
+                label, hint = _LABELS[key]
+                self.params[key] = gui.add_slider(label, spec.lo, spec.hi, spec.step, values[key], hint=hint)
+            self.defaults = gui.add_button("Reset to defaults", icon=viser.Icon.ARROW_BACK_UP,
+                                           hint="Back to the configuration the app started with.")
+        with gui.add_folder("Advanced", expand_by_default=False):
+            for key in ("eps", "k_max"):
+                spec = PARAM_SPECS[key]
+                label, hint = _LABELS[key]
+                self.params[key] = gui.add_number(label, values[key], min=spec.lo, max=spec.hi, step=spec.step,
+                                                  hint=hint)
+            self.ghosts = gui.add_dropdown("Horizon ghosts", GHOST_KINDS, initial_value="rollout",
+                                           hint="rollout: the unicycle integrated N samples with the gains held; "
+                                                "model: the MPC's linearised prediction mapped back to poses.")
+        self._last.update(values)
+        self._last.update(preset=self.preset.value, solver=solver, mode=config.mode, ghosts="rollout", speed=1.0)
+        self._bind()
+
+    # -- guard ---------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _syncing(self) -> Iterator[None]:
+        depth = getattr(self._local, "depth", 0)
+        self._local.depth = depth + 1
+        try:
+            yield
+        finally:
+            self._local.depth = depth
+
+    def _is_syncing(self) -> bool:
+        return getattr(self._local, "depth", 0) > 0
+
+    def _write(self, handle: Any, value: Any) -> None:
+        with self._syncing():
+            handle.value = value
+
+    def _safe(self, fn: Callable[[], None]) -> None:
+        if self._is_syncing():
+            return
+        try:
+            with self._lock:
+                fn()
+        except Exception:  # noqa: BLE001 - no exception may escape a callback
+            _log.exception("GUI callback failed")
+
+    def _submit(self, request: Request) -> None:
+        self._submit_fn(request)
+
+    @staticmethod
+    def _tell(client: viser.ClientHandle | None, title: str, body: str) -> None:
+        if client is None:
+            return
+        try:
+            client.add_notification(title, body, auto_close_seconds=5.0, color="yellow")
+        except Exception:  # noqa: BLE001 - the tab may be closing
+            pass
+
+    # -- callbacks ----------------------------------------------------------------------------
+    def _bind(self) -> None:
+        for key, handle in self.params.items():
+            self._bind_number(key, handle)
+        self.speed.on_update(lambda e: self._safe(lambda: self._on_speed(e)))
+        self.solver.on_update(lambda e: self._safe(lambda: self._on_choice(e, "solver", SOLVER_NAMES)))
+        self.mode.on_update(lambda e: self._safe(lambda: self._on_choice(e, "mode", MODES)))
+        self.ghosts.on_update(lambda e: self._safe(lambda: self._on_choice(e, "ghosts", GHOST_KINDS)))
+        self.preset.on_update(lambda e: self._safe(lambda: self._on_preset(e)))
+        self.play.on_click(lambda e: self._safe(lambda: self._submit(TogglePlay(origin=e.client_id))))
+        self.step.on_click(lambda e: self._safe(lambda: self._submit(StepOnce(origin=e.client_id))))
+        self.reset.on_click(lambda e: self._safe(lambda: self._submit(ResetRun(origin=e.client_id))))
+        self.add_target.on_click(lambda e: self._safe(lambda: self._submit(AddTarget(origin=e.client_id))))
+        self.remove_target.on_click(lambda e: self._safe(lambda: self._submit(RemoveTarget(origin=e.client_id))))
+        self.defaults.on_click(lambda e: self._safe(lambda: self._submit(
+            SetConfig(config=self._defaults[0], solver=self._defaults[1], label="defaults", origin=e.client_id))))
+
+    def _bind_number(self, key: str, handle: viser.GuiSliderHandle | viser.GuiNumberHandle) -> None:
+        spec = PARAM_SPECS[key]
+        handle.on_update(lambda e: self._safe(lambda: self._on_number(e, key, handle, spec)))
+
+    def _on_number(self, event: viser.GuiEvent, key: str, handle: Any, spec: NumberSpec) -> None:
+        raw = handle.value
+        try:
+            value = spec.coerce(raw)
+        except Rejected as exc:
+            self._write(handle, self._last[key])
+            self._tell(event.client, "Value ignored", f"{_LABELS[key][0]}: {exc}")
+            return
+        if value != raw or type(value) is not type(raw):
+            self._write(handle, value)  # show every tab the value actually used
+        self._last[key] = value
+        self._submit(SetParam(name=key, value=value, origin=event.client_id))  # type: ignore[arg-type]
+
+    def _on_speed(self, event: viser.GuiEvent) -> None:
+        try:
+            value = SPEED_SPEC.coerce(self.speed.value)
+        except Rejected as exc:
+            self._write(self.speed, self._last["speed"])
+            self._tell(event.client, "Value ignored", f"Speed: {exc}")
+            return
+        if value != self.speed.value:
+            self._write(self.speed, value)
+        self._last["speed"] = value
+        self._submit(SetSpeed(speed=float(value), origin=event.client_id))
+
+    def _on_choice(self, event: viser.GuiEvent, what: str, options: Sequence[str]) -> None:
+        handle = {"solver": self.solver, "mode": self.mode, "ghosts": self.ghosts}[what]
+        try:
+            value = choice(handle.value, options)
+        except Rejected as exc:
+            self._write(handle, self._last[what])
+            self._tell(event.client, "Value ignored", f"{what}: {exc}")
+            return
+        self._last[what] = value
+        origin = event.client_id
+        if what == "solver":
+            self._submit(SetSolver(solver=value, origin=origin))  # type: ignore[arg-type]
+        elif what == "mode":
+            self._submit(SetParam(name="mode", value=value, origin=origin))
+        else:
+            self._submit(SetGhosts(kind=value, origin=origin))  # type: ignore[arg-type]
+
+    def _on_preset(self, event: viser.GuiEvent) -> None:
+        options = tuple(self._presets) + (CUSTOM_PRESET,)
+        try:
+            name = choice(self.preset.value, options)
+        except Rejected as exc:
+            self._write(self.preset, self._last["preset"])
+            self._tell(event.client, "Value ignored", f"Preset: {exc}")
+            return
+        if name == CUSTOM_PRESET:
+            return  # "custom" only labels a hand-tuned configuration
+        preset = self._presets[name]
+        self._submit(SetConfig(config=preset.config, solver=preset.solver, label=name, origin=event.client_id))
+
+    def on_gizmo(self, key: GizmoKey, handle: viser.TransformControlsHandle,
+                 event: viser.TransformControlsEvent) -> None:
+        """Scene callback for gizmo updates (see :class:`app.scene.SceneView`)."""
+        if event.phase != "update":
+            return  # start/end carry the pose of the surrounding updates
+        self._safe(lambda: self._on_gizmo(key, handle, event))
+
+    def _on_gizmo(self, key: GizmoKey, handle: viser.TransformControlsHandle,
+                  event: viser.TransformControlsEvent) -> None:
+        try:
+            pose, changed = planar_pose(handle.position, handle.wxyz)
+        except Rejected as exc:
+            last = self._last_pose.get(key)
+            if last is not None:
+                place_gizmo(handle, last)
+            self._tell(event.client, "Pose ignored", str(exc))
+            return
+        if changed:
+            place_gizmo(handle, pose)  # keep the gizmo on the ground plane, inside the limits
+        self._last_pose[key] = pose
+        self._submit(SetPose(kind=key[0], index=key[1], pose=pose, origin=event.client_id))
+
+    def remember_poses(self, start: Pose, targets: Sequence[Pose]) -> None:
+        """Record the gizmo poses the app placed (reverting to them needs a last value)."""
+        with self._lock:
+            self._last_pose[("start", 0)] = start
+            for i, t in enumerate(targets):
+                self._last_pose[("target", i)] = t
+            for k in [k for k in self._last_pose if k[0] == "target" and k[1] >= len(targets)]:
+                del self._last_pose[k]
+
+    # -- sync from the loop -------------------------------------------------------------------
+    def _preset_name(self, config: MPCConfig, solver: str) -> str:
+        for p in self._presets.values():
+            if p.config == config and p.solver == solver:
+                return p.name
+        return CUSTOM_PRESET
+
+    def show_config(self, config: MPCConfig, solver: SolverName) -> None:
+        """Make every control show ``config`` and ``solver`` (the loop's valid state)."""
+        with self._lock, self._syncing():
+            for key, value in _config_values(config).items():
+                handle = self.params[key]
+                if handle.value != value:
+                    handle.value = value
+                self._last[key] = value
+            for what, handle, value in (("solver", self.solver, solver), ("mode", self.mode, config.mode)):
+                if handle.value != value:
+                    handle.value = value
+                self._last[what] = value
+        self.show_preset(config, solver)
+
+    def show_preset(self, config: MPCConfig, solver: SolverName) -> None:
+        """Select the preset matching ``config`` and ``solver``, else "custom"."""
+        with self._lock, self._syncing():
+            name = self._preset_name(config, solver)
+            if self.preset.value != name:
+                self.preset.value = name
+            self._last["preset"] = name
+
+    def show_run(self, playing: bool) -> None:
+        """Play/pause button face."""
+        with self._lock, self._syncing():
+            self.play.label = "Pause" if playing else "Play"
+            self.play.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
+            self.play.color = "orange" if playing else "green"
+
+    def show_targets(self, count: int) -> None:
+        """Enable "Remove last target" only when there is more than one."""
+        self.remove_target.disabled = count <= 1
+
+    def show_status(self, markdown: str) -> None:
+        """The readout."""
+        if self.status.content != markdown:
+            self.status.content = markdown
+
+    @property
+    def numeric_values(self) -> dict[str, float | int]:
+        """Current values of the numeric controls (for tests)."""
+        return {k: h.value for k, h in self.params.items()}

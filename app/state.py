@@ -1,0 +1,892 @@
+"""App state and the single simulation loop that owns it.
+
+Data flow (one way)::
+
+    browser -> viser callback (panel) -> validated Request -> submit() -> loop thread
+            -> polarmpc_core (step / preview) -> render inside server.atomic() -> browsers
+
+* GUI callbacks never touch the controller: they only :meth:`AppLoop.submit` frozen
+  request dataclasses (a list under a lock) and wake the loop.
+* :class:`AppLoop` is the one owner of the configuration, the live controller, the
+  stepper and the render state. It drains all pending requests at once, applies them,
+  steps the live robot in real time x speed while playing and renders at ``frame_rate``
+  (idle, blocked on an event, while paused).
+* The closed-loop preview (30 s from the start pose) runs in :class:`PreviewWorker`: the
+  latest request wins, a running preview is abandoned between two samples as soon as a
+  newer one is requested (generation counter), and partial paths are published every
+  ~50 ms so a slow solver still gives immediate feedback. The loop renders only the
+  newest generation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable, Literal, Sequence, Union
+
+import numpy as np
+import viser
+
+from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics, lower_bound, wrap_angle
+from polarmpc_core.metrics import CONV_RHO, CONV_THETA
+
+from .geometry import Pose, lerp_pose
+from .plots import LiveBuffer, LivePlots, PlotSeries
+from .presets import SolverName
+from .sim import GhostKind, Stepper, StepRecord, build_controller, n_samples, predict_poses, records_to_trajectory
+
+if TYPE_CHECKING:  # panel imports the request types from here
+    from .panel import ControlPanel
+    from .scene import SceneView
+
+__all__ = [
+    "ParamName",
+    "SetParam",
+    "SetSolver",
+    "SetConfig",
+    "SetPose",
+    "AddTarget",
+    "RemoveTarget",
+    "TogglePlay",
+    "SetPlaying",
+    "StepOnce",
+    "ResetRun",
+    "SetSpeed",
+    "SetGhosts",
+    "Request",
+    "PreviewJob",
+    "PreviewResult",
+    "PreviewWorker",
+    "Snapshot",
+    "AppLoop",
+    "MAX_TARGETS",
+    "DEFAULT_START",
+    "DEFAULT_TARGETS",
+]
+
+_log = logging.getLogger(__name__)
+
+ParamName = Literal["Q0", "Q1", "Q2", "R0", "R1", "N", "T", "v_max", "w_max", "eps", "k_max", "mode"]
+MAX_TARGETS = 8
+DEFAULT_START: Pose = (-1.5, -1.0, 0.0)
+DEFAULT_TARGETS: tuple[Pose, ...] = ((0.0, 0.0, math.pi / 2),)
+# Where "Add target" puts targets 2, 3, 4 (the paper's Fig. 12 / sequence3 legs), then
+# further ones offset from the last.
+_NEXT_TARGETS: tuple[Pose, ...] = ((1.0, 1.0, 0.0), (2.0, 0.0, -math.pi / 2), (1.0, -1.0, math.pi))
+
+
+def _now() -> float:
+    return time.perf_counter()
+
+
+# -- requests (what callbacks may ask for) ---------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class _Request:
+    origin: int | None = None
+    """Client id of the tab that asked (notifications go there); None: the server."""
+    t: float = field(default_factory=_now)
+    """perf_counter() when the request was made (for latency figures)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetParam(_Request):
+    """Change one tuning value (already clamped to its control's range)."""
+
+    name: ParamName
+    value: float | int | str
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetSolver(_Request):
+    """Switch the gain solver."""
+
+    solver: SolverName
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetConfig(_Request):
+    """Replace the whole configuration (a preset, or reset to defaults)."""
+
+    config: MPCConfig
+    solver: SolverName | None = None
+    label: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetPose(_Request):
+    """Move the start pose or target ``index``."""
+
+    kind: Literal["start", "target"]
+    index: int
+    pose: Pose
+
+
+@dataclass(frozen=True, kw_only=True)
+class AddTarget(_Request):
+    """Append a target to the sequence."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RemoveTarget(_Request):
+    """Drop the last target (the first one always stays)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class TogglePlay(_Request):
+    """Play if paused, pause if playing."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetPlaying(_Request):
+    """Play or pause."""
+
+    playing: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class StepOnce(_Request):
+    """Pause and advance exactly one sample."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ResetRun(_Request):
+    """Put the robot back at the start pose (paused)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetSpeed(_Request):
+    """Playback speed, a multiple of real time (already clamped)."""
+
+    speed: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetGhosts(_Request):
+    """Which horizon prediction to draw."""
+
+    kind: GhostKind
+
+
+Request = Union[
+    SetParam, SetSolver, SetConfig, SetPose, AddTarget, RemoveTarget, TogglePlay, SetPlaying, StepOnce,
+    ResetRun, SetSpeed, SetGhosts,
+]
+
+
+# -- the preview worker ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PreviewJob:
+    """One preview computation."""
+
+    generation: int
+    solver: SolverName
+    config: MPCConfig
+    start: Pose
+    targets: tuple[Pose, ...]
+    duration: float
+    t_request: float
+
+
+@dataclass(frozen=True)
+class PreviewResult:
+    """A (partial or complete) preview.
+
+    Attributes:
+        generation: Of the job it answers.
+        poses: ``(n, 3)`` poses computed so far.
+        complete: The whole duration was simulated.
+        trajectory: The full trajectory (complete results only).
+        metrics: Its metrics (complete results only).
+        compute_time: Seconds spent so far.
+        t_request: When the request that caused it was made.
+        error: Set when the computation failed.
+    """
+
+    generation: int
+    poses: np.ndarray
+    complete: bool
+    trajectory: Trajectory | None
+    metrics: RunMetrics | None
+    compute_time: float
+    t_request: float
+    error: str | None = None
+
+
+class PreviewWorker:
+    """Computes previews in a daemon thread; the latest job wins.
+
+    Args:
+        deliver: Called (from the worker thread) with every result.
+        partial_every: Seconds between partial results.
+    """
+
+    def __init__(self, deliver: Callable[[PreviewResult], None], *, partial_every: float = 0.05) -> None:
+        self._deliver = deliver
+        self._partial_every = partial_every
+        self._cond = threading.Condition()
+        self._job: PreviewJob | None = None
+        self._latest = -1
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="polarmpc-preview", daemon=True)
+        self._thread.start()
+
+    def submit(self, job: PreviewJob) -> None:
+        """Replace any pending job; a running older one stops at its next sample."""
+        with self._cond:
+            self._job = job
+            self._latest = job.generation
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """End the thread."""
+        with self._cond:
+            self._stopped = True
+            self._latest = -2
+            self._cond.notify()
+        self._thread.join(timeout=5.0)
+
+    def _stale(self, generation: int) -> bool:
+        return self._latest != generation  # a plain read: the GIL makes it atomic
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._job is None and not self._stopped:
+                    self._cond.wait()
+                if self._stopped:
+                    return
+                job, self._job = self._job, None
+            try:
+                self._compute(job)
+            except Exception as exc:  # noqa: BLE001 - report, never kill the worker
+                _log.exception("preview failed")
+                self._deliver(PreviewResult(job.generation, np.array([job.start]), False, None, None, 0.0,
+                                            job.t_request, f"{type(exc).__name__}: {exc}"))
+
+    def _compute(self, job: PreviewJob) -> None:
+        t0 = _now()
+        controller = build_controller(job.solver, job.config)
+        stepper = Stepper(controller, job.start, job.targets)
+        n = n_samples(job.duration, job.config.T)
+        records: list[StepRecord] = []
+        last_publish = t0
+        last_target = len(job.targets) - 1
+        for _ in range(n + 1):  # n intervals -> n + 1 rows, as simulate
+            if self._stale(job.generation):
+                return
+            rec = stepper.step()
+            records.append(rec)
+            if len(records) >= 2 and _at_rest(records[-2], rec, last_target):
+                # A fixed point: stopped on the final target, pose and command unchanged
+                # from the previous row, so every later row is this one (simulate would
+                # spend the rest of the horizon recomputing it).
+                records.extend(dataclasses.replace(rec, k=k, t=k * job.config.T) for k in range(len(records), n + 1))
+                break
+            now = _now()
+            if now - last_publish >= self._partial_every:
+                last_publish = now
+                poses = np.array([r.pose for r in records] + [records[-1].next_pose])
+                self._deliver(PreviewResult(job.generation, poses, False, None, None, now - t0, job.t_request))
+        traj = records_to_trajectory(records, job.start, job.targets, controller)
+        metrics = compute_metrics(traj)
+        if self._stale(job.generation):
+            return
+        self._deliver(PreviewResult(job.generation, traj.poses, True, traj, metrics, _now() - t0, job.t_request))
+
+
+def _at_rest(prev: StepRecord, rec: StepRecord, last_target: int) -> bool:
+    return (
+        rec.cmd.mode == "stop" and prev.cmd.mode == "stop"
+        and rec.target_index == prev.target_index == last_target
+        and rec.pose == prev.pose == rec.next_pose
+        and rec.cmd.case == prev.cmd.case
+    )
+
+
+# -- the published snapshot (tests, benchmarks) -------------------------------------------
+@dataclass(frozen=True)
+class Snapshot:
+    """What the loop last rendered; a consistent copy for other threads."""
+
+    config: MPCConfig
+    solver: SolverName
+    start: Pose
+    targets: tuple[Pose, ...]
+    playing: bool
+    speed: float
+    ghosts: GhostKind
+    t: float
+    pose: Pose
+    k: int
+    target_index: int
+    mode: str
+    status: str
+    case: int
+    gains: tuple[float, float, float]
+    fallbacks: int
+    converged: bool
+    t_conv: float | None
+    ratio: float | None
+    preview_generation: int
+    preview_rendered: int
+    preview_metrics: RunMetrics | None
+    preview_poses: np.ndarray | None
+    preview_fallbacks: int
+    frames: int
+    loop_hz: float
+    applied: int
+
+
+_FRAME_BUDGET = 0.6  # share of a frame the live stepping may use before it lets time lag
+_SLOW_RATE = 10.0  # Hz of plot, trail and readout updates while playing
+
+
+class AppLoop:
+    """The simulation loop: owns the state, applies requests, steps, renders.
+
+    Args:
+        server: The viser server.
+        scene: Scene renderer.
+        panel: Control panel (for GUI sync and the readout).
+        plots: uPlot charts.
+        config: Initial configuration.
+        solver: Initial solver.
+        start: Initial start pose.
+        targets: Initial targets.
+        preview_duration: Seconds of closed loop in the preview.
+        frame_rate: Render rate while playing (Hz).
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        scene: SceneView,
+        panel: ControlPanel,
+        plots: LivePlots,
+        *,
+        config: MPCConfig,
+        solver: SolverName,
+        start: Pose = DEFAULT_START,
+        targets: Sequence[Pose] = DEFAULT_TARGETS,
+        preview_duration: float = 30.0,
+        frame_rate: float = 30.0,
+    ) -> None:
+        self._server = server
+        self._scene = scene
+        self._panel = panel
+        self._plots = plots
+        self._frame_dt = 1.0 / frame_rate
+        self._preview_duration = preview_duration
+        # Request inbox (the only state callbacks touch).
+        self._inbox_lock = threading.Lock()
+        self._inbox: list[Request] = []
+        self._submitted = 0
+        self._results: list[PreviewResult] = []
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        # Owned by the loop thread from start() on.
+        self._config = config
+        self._solver: SolverName = solver
+        self._start: Pose = start
+        self._targets: list[Pose] = list(targets)
+        self._playing = False
+        self._speed = 1.0
+        self._ghost_kind: GhostKind = "rollout"
+        self._generation = 0
+        self._preview_rendered = -1
+        self._preview_metrics: RunMetrics | None = None
+        self._preview_traj: Trajectory | None = None
+        self._preview_poses: np.ndarray | None = None
+        self._fallback_noted: str | None = None
+        self._plots_dirty = True
+        self._buffer = LiveBuffer()
+        self._frames = 0
+        self._applied = 0
+        self._loop_hz = 0.0
+        self._last_slow = 0.0
+        self._actual_speed = 0.0
+        self.preview_latencies: deque[float] = deque(maxlen=500)
+        self.preview_compute_times: deque[float] = deque(maxlen=500)
+        self.frame_times: deque[float] = deque(maxlen=500)
+        self._snapshot_cond = threading.Condition()
+        self._snapshot: Snapshot | None = None
+        self._worker = PreviewWorker(self._deliver)
+        self._reset_run()
+        self._thread = threading.Thread(target=self._run, name="polarmpc-loop", daemon=True)
+
+    # -- API for other threads -------------------------------------------------------------
+    def start(self) -> None:
+        """Start the loop thread (renders the initial state and requests a preview)."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the loop and the preview worker."""
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=5.0)
+        self._worker.stop()
+
+    def submit(self, request: Request) -> None:
+        """Queue a request (thread-safe; never blocks on the loop)."""
+        with self._inbox_lock:
+            self._inbox.append(request)
+            self._submitted += 1
+        self._wake.set()
+
+    def snapshot(self) -> Snapshot | None:
+        """The last published state."""
+        with self._snapshot_cond:
+            return self._snapshot
+
+    def wait_for(self, predicate: Callable[[Snapshot], bool], timeout: float = 10.0) -> Snapshot | None:
+        """Block until a published snapshot satisfies ``predicate`` (None on timeout)."""
+        deadline = time.monotonic() + timeout
+        with self._snapshot_cond:
+            while True:
+                if self._snapshot is not None and predicate(self._snapshot):
+                    return self._snapshot
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._snapshot_cond.wait(left)
+
+    def wait_preview(self, timeout: float = 30.0) -> Snapshot | None:
+        """Block until every request so far is applied and its complete preview rendered."""
+        with self._inbox_lock:
+            submitted = self._submitted
+        return self.wait_for(
+            lambda s: s.applied >= submitted and s.preview_rendered == s.preview_generation, timeout
+        )
+
+    def _deliver(self, result: PreviewResult) -> None:
+        with self._inbox_lock:
+            self._results.append(result)
+        self._wake.set()
+
+    # -- the loop --------------------------------------------------------------------------
+    def _run(self) -> None:
+        self._request_preview(_now())
+        self._guarded(self._render_initial)
+        last_tick = _now()
+        next_frame = last_tick
+        while not self._stop.is_set():
+            # Paused: sleep until a request or a preview result arrives. Playing: also wake
+            # for the next frame.
+            timeout = max(0.0, next_frame - _now()) if self._playing else 0.5
+            self._wake.wait(timeout)
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            now = _now()
+            was_playing = self._playing
+            self._guarded(lambda: self._iteration(now, now - last_tick if was_playing else 0.0))
+            last_tick = now
+            if self._playing:
+                if now >= next_frame:
+                    next_frame += self._frame_dt
+                    # Behind (a slow frame): start the next one shortly, never busy-wait.
+                    next_frame = max(next_frame, _now() + 0.002)
+            else:
+                next_frame = now
+
+    def _guarded(self, fn: Callable[[], None]) -> None:
+        # Nothing may kill the loop: log, tell the tabs, carry on with the last good state.
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001
+            _log.exception("simulation loop error")
+            self._notify(None, "Internal error", f"{type(exc).__name__}: {exc}", "red")
+
+    def _iteration(self, now: float, dt: float) -> None:
+        with self._inbox_lock:
+            requests, self._inbox = self._inbox, []
+            results, self._results = self._results, []
+        dirty: set[str] = set()
+        preview_t: float | None = None
+        for r in requests:
+            if self._apply(r, dirty):
+                preview_t = r.t  # the newest change the preview must reflect
+            self._applied += 1
+        if preview_t is not None:
+            self._request_preview(preview_t)
+        newest = next((r for r in reversed(results) if r.generation == self._generation), None)
+        if newest is not None:
+            if newest.error:
+                self._notify(None, "Preview failed", newest.error, "red")
+                self._preview_rendered = newest.generation
+            dirty.add("preview")
+        if self._playing and dt > 0.0:
+            self._advance_live(now, dt)
+            dirty.add("robot")
+        frame = self._playing or bool(dirty)
+        if not frame:
+            self._publish()
+            return
+        slow_due = (now - self._last_slow) >= 1.0 / _SLOW_RATE
+        with self._server.atomic():
+            if "preview" in dirty and newest is not None and newest.error is None:
+                self._render_preview(newest)
+            if {"robot", "reset"} & dirty:
+                self._render_robot()
+            if "gizmos" in dirty:
+                self._scene.set_target_count(self._targets)
+                self._panel.show_targets(len(self._targets))
+                self._panel.remember_poses(self._start, self._targets)
+            if "reset" in dirty:
+                self._scene.trail.reset(self._start)
+            if "panel" in dirty:
+                self._panel.show_config(self._config, self._solver)
+            elif "preset" in dirty:
+                self._panel.show_preset(self._config, self._solver)
+            if "run" in dirty:
+                self._panel.show_run(self._playing)
+            if slow_due or not self._playing or {"reset", "step"} & dirty:
+                self._last_slow = now
+                self._scene.trail.render()
+                if self._plots_dirty:
+                    self._render_plots()
+                self._panel.show_status(self._status_markdown())
+        if newest is not None and newest.complete and newest.error is None:
+            self.preview_latencies.append(_now() - newest.t_request)
+            self.preview_compute_times.append(newest.compute_time)
+        if self._playing:
+            self._frames += 1
+            self.frame_times.append(now)
+            if len(self.frame_times) >= 2:
+                span = self.frame_times[-1] - self.frame_times[0]
+                self._loop_hz = (len(self.frame_times) - 1) / span if span > 0 else 0.0
+        self._publish()
+
+    def _render_initial(self) -> None:
+        with self._server.atomic():
+            self._render_robot()
+            self._scene.trail.render()
+            self._panel.show_config(self._config, self._solver)
+            self._panel.show_run(self._playing)
+            self._panel.show_targets(len(self._targets))
+            self._panel.remember_poses(self._start, self._targets)
+            self._render_plots()
+            self._panel.show_status(self._status_markdown())
+        self._publish()
+
+    # -- requests ----------------------------------------------------------------------------
+    def _apply(self, r: Request, dirty: set[str]) -> bool:
+        """Apply one request; True when the preview must be recomputed."""
+        if isinstance(r, SetParam):
+            return self._apply_config(self._param_config(r), self._solver, r.origin, dirty, sync_all=False)
+        if isinstance(r, SetSolver):
+            return self._apply_config(self._config, r.solver, r.origin, dirty, sync_all=False)
+        if isinstance(r, SetConfig):
+            return self._apply_config(r.config, r.solver or self._solver, r.origin, dirty, sync_all=True)
+        if isinstance(r, SetPose):
+            return self._apply_pose(r, dirty)
+        if isinstance(r, AddTarget):
+            if len(self._targets) >= MAX_TARGETS:
+                self._notify(r.origin, "Target limit", f"At most {MAX_TARGETS} targets.", "yellow")
+                return False
+            n = len(self._targets)
+            if n - 1 < len(_NEXT_TARGETS):
+                pose = _NEXT_TARGETS[n - 1]
+            else:
+                last = self._targets[-1]
+                pose = (max(-9.0, min(9.0, last[0] + 1.0)), max(-9.0, min(9.0, last[1] + 0.5)), last[2])
+            self._targets.append(pose)
+            self._targets_changed(dirty)
+            return True
+        if isinstance(r, RemoveTarget):
+            if len(self._targets) <= 1:
+                return False
+            self._targets.pop()
+            self._targets_changed(dirty)
+            return True
+        if isinstance(r, TogglePlay):
+            self._set_playing(not self._playing, dirty)
+            return False
+        if isinstance(r, SetPlaying):
+            self._set_playing(r.playing, dirty)
+            return False
+        if isinstance(r, StepOnce):
+            self._set_playing(False, dirty)
+            self._step_live()
+            self._live_started = True
+            dirty.update({"robot", "step"})
+            return False
+        if isinstance(r, ResetRun):
+            self._reset_run()
+            dirty.update({"reset", "run"})
+            return False
+        if isinstance(r, SetSpeed):
+            self._speed = float(r.speed)
+            return False
+        if isinstance(r, SetGhosts):
+            self._ghost_kind = r.kind
+            self._ghosts = None
+            dirty.add("robot")
+            return False
+        raise TypeError(f"unknown request {r!r}")
+
+    def _param_config(self, r: SetParam) -> MPCConfig | str:
+        c = self._config
+        try:
+            if r.name in ("Q0", "Q1", "Q2"):
+                q = np.diag(c.Q).copy()
+                q[int(r.name[1])] = float(r.value)
+                return c.replace(Q=q)
+            if r.name in ("R0", "R1"):
+                rr = np.diag(c.R).copy()
+                rr[int(r.name[1])] = float(r.value)
+                return c.replace(R=rr)
+            return c.replace(**{r.name: r.value})
+        except ValueError as exc:
+            return str(exc)
+
+    def _apply_config(
+        self, config: MPCConfig | str, solver: SolverName, origin: int | None, dirty: set[str], *, sync_all: bool
+    ) -> bool:
+        # The controls are re-synced from the loop's state only when they may show something
+        # else (a rejected value, a preset): re-writing them after every accepted slider step
+        # would drag a slider back to a value the user has already moved past.
+        if isinstance(config, str):
+            # An invalid combination (e.g. k_max below a default gain): keep the last valid one.
+            self._notify(origin, "Invalid setting", f"{config}. Keeping the last valid configuration.", "red")
+            dirty.add("panel")
+            return False
+        dirty.add("panel" if sync_all else "preset")
+        if config == self._config and solver == self._solver:
+            return False
+        if solver != self._solver:
+            self._fallback_noted = None
+        self._config, self._solver = config, solver
+        self._ghosts = None
+        if self._live_started:
+            self._fallback_base += self._stepper.controller.fallbacks
+            self._stepper.set_controller(build_controller(solver, config))
+        else:
+            self._reset_run()
+            dirty.add("reset")
+        dirty.add("robot")
+        return True
+
+    def _apply_pose(self, r: SetPose, dirty: set[str]) -> bool:
+        if r.kind == "start":
+            if r.pose == self._start:
+                return False
+            self._start = r.pose
+            if not self._live_started:
+                self._reset_run()
+                dirty.update({"reset", "robot"})
+            return True
+        if not 0 <= r.index < len(self._targets) or self._targets[r.index] == r.pose:
+            return False
+        self._targets[r.index] = r.pose
+        self._stepper.set_targets(self._targets)
+        if not self._live_started:
+            self._reset_run()
+            dirty.update({"reset", "robot"})
+        return True
+
+    def _targets_changed(self, dirty: set[str]) -> None:
+        self._stepper.set_targets(self._targets)
+        dirty.add("gizmos")
+        if not self._live_started:
+            self._reset_run()
+            dirty.update({"reset", "robot"})
+
+    def _set_playing(self, playing: bool, dirty: set[str]) -> None:
+        if playing == self._playing:
+            return
+        self._playing = playing
+        if playing:
+            self._live_started = True
+            self.frame_times.clear()
+        dirty.add("run")
+
+    def _request_preview(self, t_request: float) -> None:
+        self._generation += 1
+        self._worker.submit(PreviewJob(
+            self._generation, self._solver, self._config, self._start, tuple(self._targets),
+            self._preview_duration, t_request,
+        ))
+
+    # -- the live run -----------------------------------------------------------------------
+    def _reset_run(self) -> None:
+        self._stepper = Stepper(build_controller(self._solver, self._config), self._start, self._targets)
+        self._fallback_base = 0
+        self._live_started = False
+        self._playing = False
+        self._buffer.clear()
+        self._plots_dirty = True
+        self._inside_since: float | None = None
+        self._run_start = self._start
+        self._prev_rec: StepRecord | None = None
+        self._rec = self._stepper.step()  # row 0: the command at the start pose
+        self._buffer.append(self._rec)
+        self._sim_time = 0.0
+        self._ghosts = predict_poses(self._stepper.controller, self._rec, self._ghost_kind)
+        self._ghosts_sent = False
+        self._note_fallbacks()
+
+    def _step_live(self) -> None:
+        """Advance exactly to the next sample and compute its command."""
+        self._sim_time = self._rec.t + self._rec.T
+        self._prev_rec = self._rec
+        self._rec = self._stepper.step()
+        self._buffer.append(self._rec)
+        self._plots_dirty = True
+        self._scene.trail.append(self._rec.pose)
+        self._update_convergence(self._rec)
+        self._note_fallbacks()
+        self._ghosts = None  # computed once per rendered frame, not per sample
+
+    def _advance_live(self, now: float, dt: float) -> None:
+        goal = self._sim_time + dt * self._speed
+        budget_end = now + _FRAME_BUDGET * self._frame_dt
+        t_before = self._sim_time
+        while goal >= self._rec.t + self._rec.T:
+            if _now() > budget_end:
+                goal = self._rec.t + self._rec.T  # cannot keep up: let simulated time lag
+                break
+            self._step_live()
+        self._sim_time = goal
+        # Smoothed so that the readout does not flicker between frames with and without a solve.
+        inst = (self._sim_time - t_before) / dt if dt > 0 else 0.0
+        self._actual_speed = 0.9 * self._actual_speed + 0.1 * inst if self._actual_speed else inst
+
+    def _update_convergence(self, rec: StepRecord) -> None:
+        final = self._targets[-1]
+        last = len(self._targets) - 1
+        inside = (
+            rec.target_index == last
+            and math.hypot(rec.pose[0] - final[0], rec.pose[1] - final[1]) < CONV_RHO
+            and abs(wrap_angle(rec.pose[2] - final[2])) < CONV_THETA
+        )
+        if not inside:
+            self._inside_since = None
+        elif self._inside_since is None:
+            self._inside_since = rec.t
+
+    def _note_fallbacks(self) -> None:
+        # Tell the tabs once per solver choice why the controller is falling back.
+        cmd = self._rec.cmd
+        if cmd.fallback and self._fallback_noted != self._solver:
+            self._fallback_noted = self._solver
+            self._notify(None, f"Solver '{self._solver}' is falling back",
+                         f"{cmd.status}. The controller uses its previous or default gains.", "yellow")
+
+    def _display_pose(self) -> Pose:
+        rec = self._rec
+        if self._prev_rec is None or self._sim_time >= rec.t:
+            # Between sample k (rec) and k + 1 (its next_pose).
+            s = (self._sim_time - rec.t) / rec.T if rec.T > 0 else 0.0
+            return lerp_pose(rec.pose, rec.next_pose, s)
+        return rec.pose
+
+    # -- rendering -------------------------------------------------------------------------
+    def _render_robot(self) -> None:
+        self._scene.set_robot_pose(self._display_pose())
+        # Ghosts change once per sample (or on a config change), not once per frame.
+        if self._ghosts is None or not self._ghosts_sent:
+            if self._ghosts is None:
+                self._ghosts = predict_poses(self._stepper.controller, self._rec, self._ghost_kind)
+            self._scene.set_ghosts(self._ghosts)
+            self._ghosts_sent = True
+
+    def _render_preview(self, result: PreviewResult) -> None:
+        self._scene.set_preview(result.poses, result.complete)
+        if result.complete:
+            self._preview_rendered = result.generation
+            self._preview_metrics = result.metrics
+            self._preview_traj = result.trajectory
+            self._preview_poses = result.poses
+            self._plots_dirty = True
+
+    def _render_plots(self) -> None:
+        self._plots_dirty = False
+        if self._live_started:
+            self._plots.show(self._buffer.series())
+        elif self._preview_traj is not None:
+            self._plots.show(PlotSeries.from_trajectory(self._preview_traj))
+
+    def _status_markdown(self) -> str:
+        rec = self._rec
+        cmd = rec.cmd
+        k = cmd.gains
+        lb = lower_bound(self._run_start, self._targets, self._config.v_max, self._config.w_max)
+        lines = [
+            f"**t** = {rec.t:.2f} s &nbsp; **case** {'forward (A)' if cmd.case > 0 else 'backward (B)'}"
+            f" &nbsp; **mode** {cmd.mode}",
+            f"**gains** kρ = {k[0]:.3f}, kα = {k[1]:.3f}, kβ = {k[2]:.3f}",
+            f"**v** = {cmd.v:+.3f} m/s, **ω** = {cmd.w:+.3f} rad/s &nbsp; ρ = {rec.rho:.3f} m",
+            f"**solver** {self._solver}: {cmd.status} ({1e3 * cmd.solve_time:.1f} ms)",
+            f"**fallbacks** {self._fallback_base + self._stepper.controller.fallbacks}"
+            + (f" &nbsp; **target** {rec.target_index + 1}/{len(self._targets)}" if len(self._targets) > 1 else ""),
+        ]
+        if self._inside_since is not None:
+            ratio = f", t/LB = {self._inside_since / lb:.2f}" if lb > 0 else ""
+            lines.append(f"**converged** at t = {self._inside_since:.2f} s (LB {lb:.2f} s{ratio})")
+        elif self._live_started:
+            lines.append(f"**not converged yet** (LB {lb:.2f} s)")
+        m = self._preview_metrics
+        if m is not None:
+            if m.converged and m.t_conv is not None:
+                lines.append(f"**preview** converges at {m.t_conv:.2f} s, t/LB = {m.ratio:.2f}"
+                             f", path {m.path_length:.2f} m, {m.reversals} reversal(s)")
+            else:
+                lines.append(f"**preview** does not converge in {self._preview_duration:g} s"
+                             f" (final ρ = {m.final_rho:.3f} m)")
+            if m.fallbacks:
+                lines.append(f"**preview fallbacks** {m.fallbacks}")
+        if self._playing:
+            lines.append(f"*playing at {self._actual_speed:.2f}× (asked {self._speed:g}×), {self._loop_hz:.0f} fps*")
+        return "  \n".join(lines)
+
+    def _notify(self, origin: int | None, title: str, body: str, color: str) -> None:
+        try:
+            clients = self._server.get_clients()
+            targets = [clients[origin]] if origin is not None and origin in clients else list(clients.values())
+            for client in targets:
+                client.add_notification(title, body, auto_close_seconds=6.0, color=color)  # type: ignore[arg-type]
+        except Exception:  # noqa: BLE001 - a closing tab must not break the loop
+            _log.debug("notification failed", exc_info=True)
+
+    def _publish(self) -> None:
+        rec = self._rec
+        lb = lower_bound(self._run_start, self._targets, self._config.v_max, self._config.w_max)
+        traj = self._preview_traj
+        snap = Snapshot(
+            config=self._config,
+            solver=self._solver,
+            start=self._start,
+            targets=tuple(self._targets),
+            playing=self._playing,
+            speed=self._speed,
+            ghosts=self._ghost_kind,
+            t=self._sim_time,
+            pose=self._display_pose(),
+            k=rec.k,
+            target_index=rec.target_index,
+            mode=rec.cmd.mode,
+            status=rec.cmd.status,
+            case=rec.cmd.case,
+            gains=tuple(float(g) for g in rec.cmd.gains),  # type: ignore[arg-type]
+            fallbacks=self._fallback_base + self._stepper.controller.fallbacks,
+            converged=self._inside_since is not None,
+            t_conv=self._inside_since,
+            ratio=(self._inside_since / lb if self._inside_since is not None and lb > 0 else None),
+            preview_generation=self._generation,
+            preview_rendered=self._preview_rendered,
+            preview_metrics=self._preview_metrics,
+            preview_poses=self._preview_poses,
+            preview_fallbacks=traj.fallbacks if traj is not None else 0,
+            frames=self._frames,
+            loop_hz=self._loop_hz,
+            applied=self._applied,
+        )
+        with self._snapshot_cond:
+            self._snapshot = snap
+            self._snapshot_cond.notify_all()
