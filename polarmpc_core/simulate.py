@@ -159,13 +159,23 @@ def _check_targets(targets: object) -> list[tuple[float, float, float]]:
 
 
 def _check_nonneg(name: str, value: float, hi: float) -> float:
+    if isinstance(value, (bool, str, bytes)):
+        raise ValueError(f"{name} must be a number in [0, {hi:g}], got {value!r}")
     try:
-        v = float(value)
+        v = float(value)  # type: ignore[arg-type]
+    except OverflowError:
+        raise ValueError(f"{name} must be in [0, {hi:g}], got an integer beyond float range") from None
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a number in [0, {hi:g}], got {value!r}") from None
     if not (math.isfinite(v) and 0.0 <= v <= hi):
         raise ValueError(f"{name} must be in [0, {hi:g}], got {value!r}")
     return v
+
+
+def _check_int(name: str, value: object, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= int(value) <= hi:
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+    return int(value)
 
 
 def simulate(
@@ -226,13 +236,13 @@ def simulate(
     n = max(1, int(round(dur / cfg.T)))
     if n > _MAX_STEPS:
         raise ValueError(f"duration / T must be at most {_MAX_STEPS} samples, got {n}")
-    sub = cfg.substeps if substeps is None else int(substeps)
-    if not 1 <= sub <= 1000:
-        raise ValueError(f"substeps must be an integer in [1, 1000], got {substeps!r}")
+    sub = cfg.substeps if substeps is None else _check_int("substeps", substeps, 1, 1000)
     s_pos = _check_nonneg("noise_pos", noise_pos, 10.0)
     s_th = _check_nonneg("noise_theta", noise_theta, 3.2)
     sw_rho = cfg.switch_rho if switch_rho is None else _check_nonneg("switch_rho", switch_rho, 100.0)
     sw_th = cfg.switch_theta if switch_theta is None else _check_nonneg("switch_theta", switch_theta, math.pi)
+    if seed is not None:
+        _check_int("seed", seed, 0, 2**63 - 1)
     rng = np.random.default_rng(seed)
     noisy = s_pos > 0.0 or s_th > 0.0
     if reset:
@@ -337,3 +347,7 @@ def advance_interval(
 def heading_error(pose: Sequence[float], target: Sequence[float]) -> float:
     """``wrap(theta - theta_r)``."""
     return wrap_angle(pose[2] - target[2])
+
+
+# Former private name, kept for callers inside the package.
+_advance = advance_interval
