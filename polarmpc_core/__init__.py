@@ -18,7 +18,8 @@ The public API is re-exported here; one module per concept:
 from __future__ import annotations
 
 from .config import DEFAULT_GAINS, MPCConfig
-from .evaluate import Evaluation, evaluate
+from .evaluate import SOLVER_CHOICES, Evaluation, build_controller, evaluate
+from .maps import ConvergenceMap, MapCancelled, convergence_map, load_map, map_to_rgb
 from .controllers import Command, ConstantGain, Controller, PolarMPC, make_controller
 from .gains import GainResult, cost, is_feasible, residual_jacobian, residuals, solve_gains
 from .kinematics import rk4_step, unicycle, wrap_angle
@@ -58,4 +59,11 @@ __all__ = [
     "simulate",
     "Evaluation",
     "evaluate",
+    "SOLVER_CHOICES",
+    "build_controller",
+    "ConvergenceMap",
+    "MapCancelled",
+    "convergence_map",
+    "load_map",
+    "map_to_rgb",
 ]

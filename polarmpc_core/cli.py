@@ -1,4 +1,4 @@
-"""The ``polarmpc`` command line: ``simulate``, ``evaluate`` and ``app``.
+"""The ``polarmpc`` command line: ``simulate``, ``evaluate``, ``map`` and ``app``.
 
 Examples
 --------
@@ -7,6 +7,8 @@ Examples
     polarmpc simulate --start -1.5 -1 0 --target 0 0 1.5708 --target 1 1 0 --json
     polarmpc evaluate ring64 --workers 2
     polarmpc evaluate my_cases.json --solver constant --json > report.json
+    polarmpc evaluate ring64 --solver nmpc          # CasADi baseline (bench extra)
+    polarmpc map --target 0 0 0 --extent 1.5 --resolution 100 --heading 0 --out map.npz
     polarmpc app --port 8080
 
 Configuration precedence: defaults < the scenario file's ``config`` < ``--config FILE`` <
@@ -26,8 +28,9 @@ from pathlib import Path
 from typing import Any, Mapping, NoReturn, Sequence
 
 from .config import MODES, MPCConfig
-from .controllers import CONTROLLERS, make_controller
-from .evaluate import Evaluation, _check_range, _finite, evaluate
+from .evaluate import SOLVER_CHOICES, Evaluation, _check_range, _finite, build_controller, evaluate
+from .maps import (DEFAULT_DURATION, DEFAULT_EARLY_STOP, DEFAULT_EXTENT, DEFAULT_RESOLUTION, MAX_RESOLUTION,
+                   convergence_map)
 from .metrics import compute_metrics
 from .scenarios import ScenarioSet, builtin_sets, load_scenarios, read_json_file
 from .simulate import Trajectory, simulate
@@ -96,11 +99,10 @@ def _workers(text: str) -> int:
 
 
 # -- parser --------------------------------------------------------------------------------
-def _add_common(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("controller and simulation")
-    g.add_argument("--solver", choices=CONTROLLERS,
-                   help="gain solver, or 'constant' for the Siegwart/Astolfi baseline "
-                        "(default: the --config preset's solver, else exact)")
+def _add_controller(g: Any, duration: float) -> None:
+    g.add_argument("--solver", choices=SOLVER_CHOICES,
+                   help="gain solver, 'constant' for the Siegwart/Astolfi baseline, or 'nmpc' for the CasADi "
+                        "nonlinear MPC baseline (needs the bench extra) (default: the --config preset's solver, else exact)")
     g.add_argument("--T", type=_finite_float, metavar="SEC", help="sampling time in seconds (default 0.1)")
     g.add_argument("--N", type=_horizon, metavar="N", help="prediction horizon in samples (default 4)")
     g.add_argument("--Q", type=_finite_float, nargs=3, metavar=("Q1", "Q2", "Q3"),
@@ -110,17 +112,58 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     g.add_argument("--vmax", type=_finite_float, metavar="M_S", help="linear speed limit in m/s (default 0.5)")
     g.add_argument("--wmax", type=_finite_float, metavar="RAD_S", help="angular speed limit in rad/s (default 5)")
     g.add_argument("--mode", choices=MODES, help="continuous feedback (paper) or zero-order hold (default continuous)")
-    g.add_argument("--duration", type=_finite_float, default=30.0, metavar="SEC",
-                   help="simulated time per run in seconds (default 30)")
+    g.add_argument("--duration", type=_finite_float, default=duration, metavar="SEC",
+                   help=f"simulated time per run in seconds (default {duration:g})")
+
+
+def _add_config_and_json(g: Any) -> None:
+    g.add_argument("--config", metavar="FILE.json",
+                   help="configuration file: an MPCConfig object, or a preset {\"name\", \"solver\", \"config\": {...}} "
+                        "as the app writes them")
+    g.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("controller and simulation")
+    _add_controller(g, 30.0)
     g.add_argument("--noise-pos", type=_finite_float, default=0.0, metavar="M",
                    help="std. dev. of the measured-position noise in m (default 0)")
     g.add_argument("--noise-theta", type=_finite_float, default=0.0, metavar="RAD",
                    help="std. dev. of the measured-heading noise in rad (default 0)")
     g.add_argument("--seed", type=_seed, metavar="INT", help="seed of the noise (non-negative integer)")
-    g.add_argument("--config", metavar="FILE.json",
-                   help="configuration file: an MPCConfig object, or a preset {\"name\", \"solver\", \"config\": {...}} "
-                        "as the app writes them")
-    g.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    _add_config_and_json(g)
+
+
+def _resolution(text: str) -> int:
+    return _int(text, 1, MAX_RESOLUTION, "the resolution")
+
+
+def _add_map(sub: Any) -> None:
+    mp = sub.add_parser(
+        "map", help="convergence-region map over a grid of start positions",
+        description="Simulate the closed loop from every cell of a resolution x resolution grid of start positions "
+                    "around the target (one start heading) and report the time to converge per cell. "
+                    "--out FILE.npz or FILE.json writes the map (and FILE.png when matplotlib is installed); "
+                    "--out FILE.png writes only the heat map.")
+    g = mp.add_argument_group("grid")
+    g.add_argument("--target", type=_finite_float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "TH"),
+                   help="target pose (default 0 0 0)")
+    g.add_argument("--extent", type=_finite_float, default=DEFAULT_EXTENT, metavar="M",
+                   help=f"half-width of the square of start positions in m (default {DEFAULT_EXTENT:g})")
+    g.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, metavar="R",
+                   help=f"cells per side, 1..{MAX_RESOLUTION} (default {DEFAULT_RESOLUTION})")
+    g.add_argument("--heading", type=_finite_float, default=0.0, metavar="TH",
+                   help="start heading of every cell in rad (default 0)")
+    g.add_argument("--workers", type=_workers, default=0, metavar="N",
+                   help="processes to use, 0 = one per CPU (default 0)")
+    g.add_argument("--early-stop", type=_finite_float, default=DEFAULT_EARLY_STOP, metavar="SEC",
+                   help=f"finish a cell after this long in the stop mode, exact without noise "
+                        f"(default {DEFAULT_EARLY_STOP:g}; negative: never, simulate the full duration)")
+    g.add_argument("--out", metavar="FILE", help="write the map: .npz or .json (plus a .png), or .png only")
+    g.add_argument("--no-png", action="store_true", help="with --out FILE.npz/.json, do not write FILE.png")
+    c = mp.add_argument_group("controller and simulation")
+    _add_controller(c, DEFAULT_DURATION)
+    _add_config_and_json(c)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -143,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--workers", type=_workers, default=1, metavar="N",
                     help="processes to use, 0 = one per CPU (default 1)")
 
+    _add_map(sub)
+
     sub.add_parser("app", help="start the browser app (arguments are passed on: --host --port --config)",
                    add_help=False)
     return parser
@@ -157,8 +202,8 @@ def _config_file(path: str) -> tuple[dict[str, Any], str | None]:
         raise ValueError(f"{where} must hold a JSON object, got {type(data).__name__}")
     data = dict(data)
     solver = data.pop("solver", None)
-    if solver is not None and solver not in CONTROLLERS:
-        raise ValueError(f"{where}: 'solver' must be one of {', '.join(CONTROLLERS)}, got {solver!r}")
+    if solver is not None and solver not in SOLVER_CHOICES:
+        raise ValueError(f"{where}: 'solver' must be one of {', '.join(SOLVER_CHOICES)}, got {solver!r}")
     if "config" in data:  # the app's preset form: {"name", "description", "solver", "config"}
         for key in ("name", "description"):
             if key in data and not isinstance(data[key], str):
@@ -223,7 +268,7 @@ def _dumps(doc: Any) -> str:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     cfg, solver = resolve_config(args)
     _check_range("duration", args.duration, 0.0, 1e5, lo_open=True)
-    controller = make_controller(solver, cfg)
+    controller = build_controller(solver, cfg)
     traj = simulate(controller, args.start, args.target, duration=args.duration,
                     noise_pos=args.noise_pos, noise_theta=args.noise_theta, seed=args.seed)
     metrics = compute_metrics(traj)
@@ -273,6 +318,62 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         noise_theta=args.noise_theta, seed=args.seed, workers=args.workers,
     )
     print(_dumps(result.to_dict()) if args.json else result.table())
+    return 0
+
+
+def _map_outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """(data file, PNG file) of ``--out``; checked before the (long) computation."""
+    if args.out is None:
+        return None, None
+    out = Path(args.out)
+    ext = out.suffix.lower()
+    if ext not in (".npz", ".json", ".png"):
+        raise ValueError(f"--out must end in .npz, .json or .png, got {args.out!r}")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"cannot write {args.out!r}: directory {str(parent)!r} does not exist")
+    if ext == ".png":
+        if not _have_matplotlib():
+            raise ValueError("--out FILE.png needs matplotlib: pip install 'polarmpc[figures]'")
+        return None, out
+    return out, (None if args.no_png or not _have_matplotlib() else out.with_suffix(".png"))
+
+
+def _have_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except Exception:  # noqa: BLE001
+        return False
+    return True
+
+
+def _cmd_map(args: argparse.Namespace) -> int:
+    cfg, solver = resolve_config(args)
+    data_path, png_path = _map_outputs(args)
+    early = None if args.early_stop < 0 else args.early_stop
+    result = convergence_map(
+        args.target, args.extent, args.resolution, args.heading, solver, cfg, duration=args.duration,
+        early_stop=early, workers=args.workers,
+    )
+    written = []
+    if data_path is not None:
+        result.save(data_path)
+        written.append(str(data_path))
+    if png_path is not None:
+        try:
+            result.save_png(png_path)
+        except OSError as exc:
+            raise ValueError(f"cannot write PNG file {str(png_path)!r}: {exc.strerror or exc}") from None
+        written.append(str(png_path))
+    if args.json:
+        print(_dumps({**result.meta(), "files": written}))
+    else:
+        text = result.summary_text()
+        if written:
+            text += "\nwritten: " + ", ".join(written)
+        if data_path is not None and png_path is None and not args.no_png:
+            text += "\n(no PNG: matplotlib is not installed; pip install 'polarmpc[figures]')"
+        print(text)
     return 0
 
 
@@ -328,7 +429,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_app(argv[1:])
     try:
         args = build_parser().parse_args(argv)
-        return _cmd_simulate(args) if args.command == "simulate" else _cmd_evaluate(args)
+        commands = {"simulate": _cmd_simulate, "evaluate": _cmd_evaluate, "map": _cmd_map}
+        return commands[args.command](args)
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0
     except (CLIError, ValueError) as exc:

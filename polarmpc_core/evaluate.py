@@ -20,12 +20,16 @@ from typing import Any, Callable, Sequence, TextIO, Union
 import numpy as np
 
 from .config import MODES, MPCConfig
-from .controllers import make_controller
+from .controllers import CONTROLLERS, make_controller
 from .metrics import compute_metrics
 from .scenarios import Scenario, ScenarioSet, load_scenarios
 from .simulate import simulate
 
-__all__ = ["Evaluation", "evaluate", "CASE_KEYS", "SUMMARY_KEYS"]
+__all__ = ["Evaluation", "evaluate", "build_controller", "SOLVER_CHOICES", "CASE_KEYS", "SUMMARY_KEYS"]
+
+#: Controller names :func:`evaluate` accepts: those of :func:`~polarmpc_core.make_controller`
+#: plus ``"nmpc"``, the CasADi baseline (needs the ``bench`` extra).
+SOLVER_CHOICES: tuple[str, ...] = (*CONTROLLERS, "nmpc")
 
 #: Keys of each entry of ``Evaluation.cases``, in order.
 CASE_KEYS: tuple[str, ...] = (
@@ -69,7 +73,7 @@ class Evaluation:
     config : MPCConfig
         Configuration the controller used.
     solver : str
-        ``"exact"``, ``"qp"``, ``"reference"`` or ``"constant"``.
+        ``"exact"``, ``"qp"``, ``"reference"``, ``"constant"`` or ``"nmpc"``.
     mode : {"continuous", "zoh"}
         How the input was applied in simulation.
     summary : dict
@@ -157,8 +161,8 @@ def evaluate(
         (a file, or a built-in set name such as ``"ring64"``).
     config : MPCConfig, optional
         Defaults to the scenario set's own configuration, else ``MPCConfig()``.
-    solver : {"exact", "qp", "reference", "constant"}
-        Controller (see :func:`~polarmpc_core.make_controller`).
+    solver : {"exact", "qp", "reference", "constant", "nmpc"}
+        Controller (see :func:`build_controller`).
     mode : {"continuous", "zoh"}, optional
         How the input is applied in simulation; defaults to ``config.mode``.
     duration : float
@@ -196,6 +200,26 @@ def evaluate(
     case_dicts = [r[0] for r in results]
     solve_ms = np.concatenate([r[1] for r in results])
     return Evaluation(cfg, solver, mode, _summary(case_dicts, solve_ms), case_dicts, source)
+
+
+def build_controller(name: str, config: MPCConfig | None = None) -> Any:
+    """:func:`~polarmpc_core.make_controller`, plus ``"nmpc"`` (:class:`~polarmpc_core.nmpc.NMPC`).
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, or ``"nmpc"`` without CasADi (the message says how to install it).
+    """
+    if name == "nmpc":
+        from .nmpc import NMPC, CasadiUnavailable
+
+        try:
+            return NMPC(config)
+        except CasadiUnavailable as exc:
+            raise ValueError(f"solver 'nmpc' is unavailable: {exc}") from None
+    if name not in CONTROLLERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVER_CHOICES)}, got {name!r}")
+    return make_controller(name, config)
 
 
 # -- inputs ---------------------------------------------------------------------------------
@@ -260,7 +284,7 @@ def _jobs(
     noise_pos: float, noise_theta: float, seed: Any,
 ) -> list[_Job]:
     # Validate everything here, before any worker starts.
-    make_controller(solver, cfg)
+    build_controller(solver, cfg)
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     dur = _check_range("duration", duration, 0.0, 1e5, lo_open=True)
@@ -276,7 +300,7 @@ def _jobs(
 # -- running ------------------------------------------------------------------------------
 def _run_case(job: _Job) -> tuple[dict[str, Any], np.ndarray]:
     """Simulate one case; returns its report entry and its solve times (ms)."""
-    controller = make_controller(job.solver, job.config)
+    controller = build_controller(job.solver, job.config)
     traj = simulate(
         controller, job.case.start, job.case.targets, duration=job.duration, mode=job.mode,
         noise_pos=job.noise_pos, noise_theta=job.noise_theta, seed=job.seed,

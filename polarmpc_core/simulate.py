@@ -242,7 +242,7 @@ def simulate(
     sw_rho = cfg.switch_rho if switch_rho is None else _check_nonneg("switch_rho", switch_rho, 100.0)
     sw_th = cfg.switch_theta if switch_theta is None else _check_nonneg("switch_theta", switch_theta, math.pi)
     if seed is not None:
-        _check_int("seed", seed, 0, 2**63 - 1)
+        _check_int("seed", seed, 0, 2**64 - 1)
     rng = np.random.default_rng(seed)
     noisy = s_pos > 0.0 or s_th > 0.0
     if reset:
