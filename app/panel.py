@@ -26,15 +26,21 @@ import viser
 from polarmpc_core import MPCConfig
 
 from .geometry import Pose
+from .race import RACE_CHOICES
 from .presets import PARAM_SPECS, SOLVER_NAMES, Preset, SolverName
 from .scene import GizmoKey, place_gizmo
 from .state import (
     AddTarget,
+    Export,
     RemoveTarget,
     Request,
     ResetRun,
     SetConfig,
     SetGhosts,
+    SetManyStarts,
+    KeepTuning,
+    StartRace,
+    StopRace,
     SetParam,
     SetPose,
     SetSolver,
@@ -147,6 +153,41 @@ class ControlPanel:
             self.ghosts = gui.add_dropdown("Horizon ghosts", GHOST_KINDS, initial_value="rollout",
                                            hint="rollout: the unicycle integrated N samples with the gains held; "
                                                 "model: the MPC's linearised prediction mapped back to poses.")
+        with gui.add_folder("Race", expand_by_default=False):
+            self.racers: dict[str, viser.GuiCheckboxHandle] = {
+                key: gui.add_checkbox(label, initial_value=key in ("mine", "kept", "exact", "constant"),
+                                      hint="my tuning: the panel's solver and sliders; the others: the paper's "
+                                           "configuration (SPEC §6) with their solver." if key == "mine" else None)
+                for key, label, _ in RACE_CHOICES
+            }
+            self.keep = gui.add_button("Keep this tuning", icon=viser.Icon.BOOKMARK,
+                                       hint="Store the current solver and sliders as 'kept tuning'; then tune "
+                                            "something else and race the two.")
+            self.race = gui.add_button("Race", icon=viser.Icon.FLAG, color="grape",
+                                       hint="Run the ticked controllers from the start pose at once, as coloured "
+                                            "ghost robots; re-run on every change of tuning or poses.")
+            self.stop_race = gui.add_button("Clear race", icon=viser.Icon.X)
+            self.race_table = gui.add_markdown("*Pick racers and press **Race**.*")
+        with gui.add_folder("Many starts", expand_by_default=False):
+            self.many = gui.add_checkbox("Show paths from 16 starts", initial_value=False,
+                                         hint="Paper Fig. 5: paths from a ring of starts 1.5 m around the first "
+                                              "target, with the current tuning; re-simulated when it changes.")
+        with gui.add_folder("Export", expand_by_default=False):
+            self.exports: dict[str, viser.GuiButtonHandle] = {
+                "csv": gui.add_button("Trajectory CSV", icon=viser.Icon.DOWNLOAD,
+                                      hint="The live run once started, else the preview: t, pose, v/ω, ρ/α/β, "
+                                           "gains, case, mode, solver status."),
+                "json": gui.add_button("Trajectory JSON", icon=viser.Icon.DOWNLOAD,
+                                       hint="The same columns plus configuration, solver and metrics."),
+                "config": gui.add_button("Configuration JSON", icon=viser.Icon.DOWNLOAD,
+                                         hint="A preset file: polarmpc simulate --config FILE and the app's "
+                                              "--config read it back identically."),
+                "html": gui.add_button("Recording (HTML, offline)", icon=viser.Icon.MOVIE,
+                                       hint="One self-contained HTML file that plays the run (or the race) in any "
+                                            "browser, without Python."),
+                "viser": gui.add_button("Recording (.viser)", icon=viser.Icon.MOVIE,
+                                        hint="viser's scene recording of the run (or the race)."),
+            }
         self._last.update(values)
         self._last.update(preset=self.preset.value, solver=solver, mode=config.mode, ghosts="rollout", speed=1.0)
         self._bind()
@@ -203,6 +244,13 @@ class ControlPanel:
         self.reset.on_click(lambda e: self._safe(lambda: self._submit(ResetRun(origin=e.client_id))))
         self.add_target.on_click(lambda e: self._safe(lambda: self._submit(AddTarget(origin=e.client_id))))
         self.remove_target.on_click(lambda e: self._safe(lambda: self._submit(RemoveTarget(origin=e.client_id))))
+        self.race.on_click(lambda e: self._safe(lambda: self._submit(StartRace(
+            racers=tuple(k for k, h in self.racers.items() if h.value is True), origin=e.client_id))))
+        self.keep.on_click(lambda e: self._safe(lambda: self._submit(KeepTuning(origin=e.client_id))))
+        self.stop_race.on_click(lambda e: self._safe(lambda: self._submit(StopRace(origin=e.client_id))))
+        self.many.on_update(lambda e: self._safe(lambda: self._on_many(e)))
+        for kind, button in self.exports.items():
+            button.on_click(lambda e, k=kind: self._safe(lambda: self._submit(Export(kind=k, origin=e.client_id))))
         self.defaults.on_click(lambda e: self._safe(lambda: self._submit(
             SetConfig(config=self._defaults[0], solver=self._defaults[1], label="defaults", origin=e.client_id))))
 
@@ -251,6 +299,15 @@ class ControlPanel:
             self._submit(SetParam(name="mode", value=value, origin=origin))
         else:
             self._submit(SetGhosts(kind=value, origin=origin))  # type: ignore[arg-type]
+
+    def _on_many(self, event: viser.GuiEvent) -> None:
+        value = self.many.value
+        if not isinstance(value, bool):  # a hostile client may send anything
+            self._write(self.many, bool(self._last.get("many", False)))
+            self._tell(event.client, "Value ignored", f"Many starts: {value!r} is not a boolean")
+            return
+        self._last["many"] = value
+        self._submit(SetManyStarts(enabled=value, origin=event.client_id))
 
     def _on_preset(self, event: viser.GuiEvent) -> None:
         options = tuple(self._presets) + (CUSTOM_PRESET,)
@@ -303,6 +360,10 @@ class ControlPanel:
                 return p.name
         return CUSTOM_PRESET
 
+    def preset_name_for(self, config: MPCConfig, solver: str) -> str:
+        """Name of the preset equal to ``config`` and ``solver``, else ``"custom"``."""
+        return self._preset_name(config, solver)
+
     def show_config(self, config: MPCConfig, solver: SolverName) -> None:
         """Make every control show ``config`` and ``solver`` (the loop's valid state)."""
         with self._lock, self._syncing():
@@ -335,6 +396,11 @@ class ControlPanel:
     def show_targets(self, count: int) -> None:
         """Enable "Remove last target" only when there is more than one."""
         self.remove_target.disabled = count <= 1
+
+    def show_race(self, markdown: str) -> None:
+        """The race table."""
+        if self.race_table.content != markdown:
+            self.race_table.content = markdown
 
     def show_status(self, markdown: str) -> None:
         """The readout."""

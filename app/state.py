@@ -35,9 +35,13 @@ import viser
 from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics, lower_bound, wrap_angle
 from polarmpc_core.metrics import CONV_RHO, CONV_THETA
 
+from .export import config_json, export_filename, live_trajectory, trajectory_csv, trajectory_json
 from .geometry import Pose, lerp_pose
 from .plots import LiveBuffer, LivePlots, PlotSeries
 from .presets import SolverName
+from .race import RACE_CHOICES, RACE_COLORS, BatchJob, BatchResult, BatchWorker, RaceEntry, RaceScene, race_entries, \
+    race_table, ring_starts
+from .record import record_trajectories
 from .sim import GhostKind, Stepper, StepRecord, build_controller, n_samples, predict_poses, records_to_trajectory
 
 if TYPE_CHECKING:  # panel imports the request types from here
@@ -58,6 +62,12 @@ __all__ = [
     "ResetRun",
     "SetSpeed",
     "SetGhosts",
+    "Export",
+    "ExportKind",
+    "StartRace",
+    "StopRace",
+    "KeepTuning",
+    "SetManyStarts",
     "Request",
     "PreviewJob",
     "PreviewResult",
@@ -172,9 +182,46 @@ class SetGhosts(_Request):
     kind: GhostKind
 
 
+ExportKind = Literal["csv", "json", "config", "viser", "html"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Export(_Request):
+    """Send the asking tab a download: the trajectory (live run once started, else the
+    preview) as CSV or JSON, the configuration as JSON, or a recording (.viser / HTML)."""
+
+    kind: ExportKind
+
+
+@dataclass(frozen=True, kw_only=True)
+class StartRace(_Request):
+    """Race the racers ``racers`` (keys of :data:`app.race.RACE_CHOICES`) from the start pose;
+    re-run whenever the tuning, the start or the targets change, until :class:`StopRace`."""
+
+    racers: tuple[str, ...]
+
+
+@dataclass(frozen=True, kw_only=True)
+class KeepTuning(_Request):
+    """Store the current configuration and solver as the race's "kept tuning" (race two tunings)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class StopRace(_Request):
+    """Remove the race from the scene."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetManyStarts(_Request):
+    """Show (or hide) the paths from a ring of starts to the first target (paper Fig. 5)."""
+
+    enabled: bool
+    count: int = 16
+
+
 Request = Union[
     SetParam, SetSolver, SetConfig, SetPose, AddTarget, RemoveTarget, TogglePlay, SetPlaying, StepOnce,
-    ResetRun, SetSpeed, SetGhosts,
+    ResetRun, SetSpeed, SetGhosts, Export, StartRace, StopRace, SetManyStarts, KeepTuning,
 ]
 
 
@@ -299,6 +346,13 @@ class PreviewWorker:
         self._deliver(PreviewResult(job.generation, traj.poses, True, traj, metrics, _now() - t0, job.t_request))
 
 
+def _race_active_end(traj: Trajectory) -> float:
+    """When a racer came to rest for good (+0.5 s), or the end of its run."""
+    d = np.abs(np.diff(traj.poses, axis=0)).sum(axis=1)
+    moving = np.flatnonzero(d > 1e-9)
+    return float(traj.t[-1]) if moving.size == 0 else float(min(traj.t[-1], traj.t[moving[-1] + 1] + 0.5))
+
+
 def _at_rest(prev: StepRecord, rec: StepRecord, last_target: int) -> bool:
     return (
         rec.cmd.mode == "stop" and prev.cmd.mode == "stop"
@@ -340,8 +394,16 @@ class Snapshot:
     frames: int
     loop_hz: float
     applied: int
+    race_labels: tuple[str, ...] = ()
+    race_complete: bool = False
+    race_metrics: tuple[RunMetrics | None, ...] = ()
+    race_time: float = 0.0
+    many_count: int = 0
+    many_complete: bool = False
+    many_converged: int = 0
 
 
+_MAX_EXPORT_ROWS = 200_000  # live samples kept for the trajectory export
 _FRAME_BUDGET = 0.6  # share of a frame the live stepping may use before it lets time lag
 _SLOW_RATE = 10.0  # Hz of plot, trail and readout updates while playing
 
@@ -413,9 +475,29 @@ class AppLoop:
         self.preview_latencies: deque[float] = deque(maxlen=500)
         self.preview_compute_times: deque[float] = deque(maxlen=500)
         self.frame_times: deque[float] = deque(maxlen=500)
+        self.exports: deque[tuple[str, int]] = deque(maxlen=50)
+        """(file name, size) of every download sent (tests)."""
         self._snapshot_cond = threading.Condition()
         self._snapshot: Snapshot | None = None
         self._worker = PreviewWorker(self._deliver)
+        # Race and many-starts views (app/race.py): their own workers, the same rules.
+        self._race_scene = RaceScene(server)
+        self._race_worker = BatchWorker(lambda r: self._deliver_batch("race", r), "polarmpc-race")
+        self._many_worker = BatchWorker(lambda r: self._deliver_batch("many", r), "polarmpc-many")
+        self._batch_results: list[tuple[str, BatchResult]] = []
+        self._race_keys: tuple[str, ...] | None = None
+        self._race_labels: tuple[str, ...] = ()
+        self._race_gen = 0
+        self._race_result: BatchResult | None = None
+        self._race_t0 = 0.0
+        self._race_time = 0.0
+        self._race_end = 0.0
+        self._race_trajectories: tuple[tuple[Trajectory, ...], tuple[str, ...]] | None = None
+        self._kept: tuple[MPCConfig, SolverName] | None = None
+        self._many_on = False
+        self._many_count = 16
+        self._many_gen = 0
+        self._many_result: BatchResult | None = None
         self._reset_run()
         self._thread = threading.Thread(target=self._run, name="polarmpc-loop", daemon=True)
 
@@ -430,6 +512,8 @@ class AppLoop:
         self._wake.set()
         self._thread.join(timeout=5.0)
         self._worker.stop()
+        self._race_worker.stop()
+        self._many_worker.stop()
 
     def submit(self, request: Request) -> None:
         """Queue a request (thread-safe; never blocks on the loop)."""
@@ -463,6 +547,17 @@ class AppLoop:
             lambda s: s.applied >= submitted and s.preview_rendered == s.preview_generation, timeout
         )
 
+    def _deliver_batch(self, kind: str, result: BatchResult) -> None:
+        with self._inbox_lock:
+            self._batch_results.append((kind, result))
+        self._wake.set()
+
+    def _animating(self) -> bool:
+        return self._playing or self._race_animating()
+
+    def _race_animating(self) -> bool:
+        return self._race_keys is not None and self._race_result is not None and self._race_time < self._race_end
+
     def _deliver(self, result: PreviewResult) -> None:
         with self._inbox_lock:
             self._results.append(result)
@@ -477,7 +572,7 @@ class AppLoop:
         while not self._stop.is_set():
             # Paused: sleep until a request or a preview result arrives. Playing: also wake
             # for the next frame.
-            timeout = max(0.0, next_frame - _now()) if self._playing else 0.5
+            timeout = max(0.0, next_frame - _now()) if self._animating() else 0.5
             self._wake.wait(timeout)
             self._wake.clear()
             if self._stop.is_set():
@@ -486,7 +581,7 @@ class AppLoop:
             was_playing = self._playing
             self._guarded(lambda: self._iteration(now, now - last_tick if was_playing else 0.0))
             last_tick = now
-            if self._playing:
+            if self._animating():
                 if now >= next_frame:
                     next_frame += self._frame_dt
                     # Behind (a slow frame): start the next one shortly, never busy-wait.
@@ -506,6 +601,7 @@ class AppLoop:
         with self._inbox_lock:
             requests, self._inbox = self._inbox, []
             results, self._results = self._results, []
+            batches, self._batch_results = self._batch_results, []
         dirty: set[str] = set()
         preview_t: float | None = None
         for r in requests:
@@ -514,6 +610,27 @@ class AppLoop:
             self._applied += 1
         if preview_t is not None:
             self._request_preview(preview_t)
+            # The race and the many-starts view follow every change of tuning or poses.
+            if self._race_keys is not None:
+                self._request_race(dirty)
+            if self._many_on:
+                self._request_many()
+        for kind, res in batches:
+            if kind == "race" and res.generation == self._race_gen and self._race_keys is not None:
+                if self._race_result is None:
+                    self._race_t0 = now  # the race clock starts with the first finished racer
+                self._race_result = res
+                self._race_end = max((_race_active_end(t) for t in res.trajectories if t is not None), default=0.0)
+                done = tuple(t for t in res.trajectories if t is not None)
+                if res.complete and len(done) == len(self._race_labels):
+                    self._race_trajectories = (done, self._race_labels)
+                dirty.add("race_table")
+            elif kind == "many" and res.generation == self._many_gen and self._many_on:
+                self._many_result = res
+                dirty.add("many")
+        if self._race_animating():
+            self._race_time = min(self._race_end, (now - self._race_t0) * self._speed)
+            dirty.add("race")
         newest = next((r for r in reversed(results) if r.generation == self._generation), None)
         if newest is not None:
             if newest.error:
@@ -523,7 +640,7 @@ class AppLoop:
         if self._playing and dt > 0.0:
             self._advance_live(now, dt)
             dirty.add("robot")
-        frame = self._playing or bool(dirty)
+        frame = self._animating() or bool(dirty)
         if not frame:
             self._publish()
             return
@@ -545,6 +662,20 @@ class AppLoop:
                 self._panel.show_preset(self._config, self._solver)
             if "run" in dirty:
                 self._panel.show_run(self._playing)
+            if "race_new" in dirty:
+                self._race_scene.set_racers(self._race_labels)
+            if "race_clear" in dirty:
+                self._race_scene.clear_race()
+            if ({"race", "race_table"} & dirty) and self._race_result is not None:
+                self._race_scene.place(self._race_result.trajectories, self._race_time)
+            if {"race_table", "race_new", "race_clear"} & dirty:
+                self._panel.show_race(race_table(self._race_labels, self._race_result, RACE_COLORS)
+                                      if self._race_keys is not None else race_table((), None, RACE_COLORS))
+            if "many" in dirty:
+                if self._many_on and self._many_result is not None:
+                    self._race_scene.set_many(self._many_result.trajectories)
+                else:
+                    self._race_scene.clear_many()
             if slow_due or not self._playing or {"reset", "step"} & dirty:
                 self._last_slow = now
                 self._scene.trail.render()
@@ -628,6 +759,42 @@ class AppLoop:
             self._ghosts = None
             dirty.add("robot")
             return False
+        if isinstance(r, Export):
+            self._export(r)
+            return False
+        if isinstance(r, StartRace):
+            keys = tuple(k for k, _, _ in RACE_CHOICES if k in r.racers)
+            if not keys:
+                self._notify(r.origin, "No racers", "Tick at least one racer.", "yellow")
+                return False
+            self._race_keys = keys
+            self._request_race(dirty)
+            return False
+        if isinstance(r, KeepTuning):
+            self._kept = (self._config, self._solver)
+            self._notify(r.origin, "Tuning kept",
+                         "Tick 'kept tuning' in Race to race it against what you tune next.", "blue")
+            if self._race_keys is not None and "kept" in self._race_keys:
+                self._request_race(dirty)
+            return False
+        if isinstance(r, StopRace):
+            self._race_keys = None
+            self._race_gen += 1
+            self._race_worker.cancel(self._race_gen)
+            self._race_result, self._race_labels, self._race_trajectories = None, (), None
+            dirty.update({"race_clear"})
+            return False
+        if isinstance(r, SetManyStarts):
+            self._many_on = bool(r.enabled)
+            self._many_count = int(r.count)
+            if self._many_on:
+                self._request_many()
+            else:
+                self._many_gen += 1
+                self._many_worker.cancel(self._many_gen)
+                self._many_result = None
+            dirty.add("many")
+            return False
         raise TypeError(f"unknown request {r!r}")
 
     def _param_config(self, r: SetParam) -> MPCConfig | str:
@@ -706,6 +873,27 @@ class AppLoop:
             self.frame_times.clear()
         dirty.add("run")
 
+    def _request_race(self, dirty: set[str]) -> None:
+        assert self._race_keys is not None
+        entries = race_entries(self._race_keys, (self._config, self._solver), self._start, self._targets,
+                               self._kept)
+        if not entries:
+            entries = race_entries(("mine",), (self._config, self._solver), self._start, self._targets)
+        self._race_gen += 1
+        self._race_labels = tuple(e.label for e in entries)
+        self._race_result = None
+        self._race_time = 0.0
+        self._race_trajectories = None
+        self._race_worker.submit(BatchJob(self._race_gen, entries, self._preview_duration))
+        dirty.update({"race_new", "race_table"})
+
+    def _request_many(self) -> None:
+        target = self._targets[0]
+        entries = tuple(RaceEntry(f"start {i + 1}", self._solver, self._config, st, (target,))
+                        for i, st in enumerate(ring_starts(target, self._many_count)))
+        self._many_gen += 1
+        self._many_worker.submit(BatchJob(self._many_gen, entries, min(self._preview_duration, 15.0)))
+
     def _request_preview(self, t_request: float) -> None:
         self._generation += 1
         self._worker.submit(PreviewJob(
@@ -725,6 +913,7 @@ class AppLoop:
         self._run_start = self._start
         self._prev_rec: StepRecord | None = None
         self._rec = self._stepper.step()  # row 0: the command at the start pose
+        self._records: list[StepRecord] = [self._rec]
         self._buffer.append(self._rec)
         self._sim_time = 0.0
         self._ghosts = predict_poses(self._stepper.controller, self._rec, self._ghost_kind)
@@ -736,6 +925,8 @@ class AppLoop:
         self._sim_time = self._rec.t + self._rec.T
         self._prev_rec = self._rec
         self._rec = self._stepper.step()
+        if len(self._records) < _MAX_EXPORT_ROWS:
+            self._records.append(self._rec)
         self._buffer.append(self._rec)
         self._plots_dirty = True
         self._scene.trail.append(self._rec.pose)
@@ -845,6 +1036,62 @@ class AppLoop:
             lines.append(f"*playing at {self._actual_speed:.2f}× (asked {self._speed:g}×), {self._loop_hz:.0f} fps*")
         return "  \n".join(lines)
 
+    # -- exports (browser downloads) ------------------------------------------------------
+    def export_trajectory(self) -> tuple[Trajectory | None, str]:
+        """The trajectory an export uses: the live run once it has moved, else the preview.
+
+        Loop thread only (tests call it after the loop has settled).
+        """
+        if self._live_started and len(self._records) > 1:
+            return live_trajectory(self._records, self._run_start, self._targets, self._stepper.controller), "live"
+        return self._preview_traj, "preview"
+
+    def _export(self, r: Export) -> None:
+        if r.kind == "config":
+            name = self._panel.preset_name_for(self._config, self._solver)
+            self._send_file(r.origin, export_filename("config", self._solver, ""),
+                            config_json(self._config, self._solver, name=name if name != "custom" else "exported"))
+            return
+        traj, source = self.export_trajectory()
+        if traj is None:
+            self._notify(r.origin, "Nothing to export yet", "The preview is still being computed.", "yellow")
+            return
+        if r.kind == "csv":
+            self._send_file(r.origin, export_filename("csv", self._solver, source), trajectory_csv(traj))
+        elif r.kind == "json":
+            metrics = self._preview_metrics if source == "preview" else None
+            self._send_file(r.origin, export_filename("json", self._solver, source),
+                            trajectory_json(traj, self._solver, source=source, metrics=metrics))
+        else:
+            trajs, labels = [traj], [f"{self._solver} ({source})"]
+            extra = getattr(self, "_race_trajectories", None)
+            if extra:
+                trajs, labels = list(extra[0]), list(extra[1])
+            kind, origin = r.kind, r.origin
+
+            def work() -> None:  # off the loop: a recording takes a second or two
+                try:
+                    rec = record_trajectories(trajs, labels)
+                    data = rec.data if kind == "viser" else rec.html().encode("utf-8")
+                    self._send_file(origin, f"polarmpc_recording.{kind}", data)
+                except Exception as exc:  # noqa: BLE001 - report, never raise in a thread
+                    _log.exception("recording failed")
+                    self._notify(origin, "Recording failed", f"{type(exc).__name__}: {exc}", "red")
+
+            threading.Thread(target=work, name="polarmpc-record", daemon=True).start()
+            self._notify(origin, "Recording", "Rendering the recording; the download starts when it is ready.",
+                         "blue")
+
+    def _send_file(self, origin: int | None, filename: str, data: bytes) -> None:
+        try:
+            clients = self._server.get_clients()
+            targets = [clients[origin]] if origin is not None and origin in clients else list(clients.values())
+            for client in targets:
+                client.send_file_download(filename, data, save_immediately=True)
+            self.exports.append((filename, len(data)))
+        except Exception:  # noqa: BLE001 - a closing tab must not break the loop
+            _log.debug("download failed", exc_info=True)
+
     def _notify(self, origin: int | None, title: str, body: str, color: str) -> None:
         try:
             clients = self._server.get_clients()
@@ -886,6 +1133,15 @@ class AppLoop:
             frames=self._frames,
             loop_hz=self._loop_hz,
             applied=self._applied,
+            race_labels=self._race_labels,
+            race_complete=bool(self._race_result is not None and self._race_result.complete),
+            race_metrics=self._race_result.metrics if self._race_result is not None else (),
+            race_time=self._race_time,
+            many_count=(sum(t is not None for t in self._many_result.trajectories)
+                        if self._many_result is not None else 0),
+            many_complete=bool(self._many_result is not None and self._many_result.complete),
+            many_converged=(sum(bool(m is not None and m.converged) for m in self._many_result.metrics)
+                            if self._many_result is not None else 0),
         )
         with self._snapshot_cond:
             self._snapshot = snap

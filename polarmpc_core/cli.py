@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Mapping, NoReturn, Sequence
 
 from .config import MODES, MPCConfig
+from .figures import add_figures_parser, cmd_figures
 from .evaluate import SOLVER_CHOICES, Evaluation, _check_range, _finite, build_controller, evaluate
 from .maps import (DEFAULT_DURATION, DEFAULT_EARLY_STOP, DEFAULT_EXTENT, DEFAULT_RESOLUTION, MAX_RESOLUTION,
                    convergence_map)
@@ -187,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="processes to use, 0 = one per CPU (default 1)")
 
     _add_map(sub)
+    add_figures_parser(sub)
 
     sub.add_parser("app", help="start the browser app (arguments are passed on: --host --port --config)",
                    add_help=False)
@@ -429,7 +431,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_app(argv[1:])
     try:
         args = build_parser().parse_args(argv)
-        commands = {"simulate": _cmd_simulate, "evaluate": _cmd_evaluate, "map": _cmd_map}
+        commands = {"simulate": _cmd_simulate, "evaluate": _cmd_evaluate, "map": _cmd_map, "figures": cmd_figures}
         return commands[args.command](args)
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0
