@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 from typing import Any, Callable, Iterator, Sequence
 
@@ -26,11 +27,14 @@ import viser
 from polarmpc_core import MPCConfig
 
 from .geometry import Pose
+from .map_overlay import DURATION_SPEC, EXTENT_SPEC, HEADING_DEG_SPEC, MAP_SOLVERS, RESOLUTION_SPEC
 from .race import RACE_CHOICES
 from .presets import PARAM_SPECS, SOLVER_NAMES, Preset, SolverName
 from .scene import GizmoKey, place_gizmo
 from .state import (
     AddTarget,
+    ComputeMap,
+    SetMapOptions,
     Export,
     RemoveTarget,
     Request,
@@ -172,6 +176,40 @@ class ControlPanel:
             self.many = gui.add_checkbox("Show paths from 16 starts", initial_value=False,
                                          hint="Paper Fig. 5: paths from a ring of starts 1.5 m around the first "
                                               "target, with the current tuning; re-simulated when it changes.")
+        with gui.add_folder("Convergence map", expand_by_default=False):
+            self.map_show = gui.add_checkbox(
+                "Show map", initial_value=False,
+                hint="Colour the ground around the first target by the time to converge from each start "
+                     "position (all with the same start heading); recomputed in the background whenever the "
+                     "target, the heading or the tuning changes.")
+            # A float control although the value is an integer: viser casts a client's value to
+            # the control's type before any callback, and int(NaN) would fail inside viser;
+            # as a float, NaN reaches the validation below and is rejected with a message.
+            self.map_resolution = gui.add_number("Cells per side", 24.0, min=RESOLUTION_SPEC.lo,
+                                                 max=RESOLUTION_SPEC.hi, step=1,
+                                                 hint="Resolution R: R × R closed-loop runs.")
+            self.map_extent = gui.add_number("Extent ± [m]", 1.5, min=EXTENT_SPEC.lo, max=EXTENT_SPEC.hi,
+                                             step=EXTENT_SPEC.step,
+                                             hint="Half-width of the square of start positions around the target.")
+            self.map_follow = gui.add_checkbox("Heading from /start", initial_value=True,
+                                               hint="Every cell starts with the start gizmo's heading; untick to "
+                                                    "fix it below.")
+            self.map_heading = gui.add_number("Start heading [°]", 0.0, min=HEADING_DEG_SPEC.lo,
+                                              max=HEADING_DEG_SPEC.hi, step=HEADING_DEG_SPEC.step, disabled=True,
+                                              hint="Start heading of every cell (world frame, 0° = +x).")
+            self.map_solver = gui.add_dropdown("Map solver", MAP_SOLVERS, initial_value="constant",
+                                               hint="tuning: the Tuning folder's solver. constant gains take "
+                                                    "seconds for a 24 × 24 map; exact and qp optimise at every "
+                                                    "step of every cell and take minutes.")
+            self.map_duration = gui.add_number("Duration [s]", 20.0, min=DURATION_SPEC.lo, max=DURATION_SPEC.hi,
+                                               step=DURATION_SPEC.step,
+                                               hint="Simulated seconds per cell; cells not converged by then "
+                                                    "are grey.")
+            self.map_compute = gui.add_button("Compute", icon=viser.Icon.GRID_DOTS,
+                                              hint="Compute (and show) the map now.")
+            self.map_progress = gui.add_progress_bar(0.0, animated=False, color="teal")
+            self.map_status = gui.add_markdown("*Tick **Show map** or press **Compute**.*")
+            self.map_legend = gui.add_markdown("")
         with gui.add_folder("Export", expand_by_default=False):
             self.exports: dict[str, viser.GuiButtonHandle] = {
                 "csv": gui.add_button("Trajectory CSV", icon=viser.Icon.DOWNLOAD,
@@ -190,6 +228,8 @@ class ControlPanel:
             }
         self._last.update(values)
         self._last.update(preset=self.preset.value, solver=solver, mode=config.mode, ghosts="rollout", speed=1.0)
+        self._last.update(map_show=False, map_resolution=24, map_extent=1.5, map_follow=True, map_heading=0.0,
+                          map_solver="constant", map_duration=20.0)
         self._bind()
 
     # -- guard ---------------------------------------------------------------------------------
@@ -249,6 +289,15 @@ class ControlPanel:
         self.keep.on_click(lambda e: self._safe(lambda: self._submit(KeepTuning(origin=e.client_id))))
         self.stop_race.on_click(lambda e: self._safe(lambda: self._submit(StopRace(origin=e.client_id))))
         self.many.on_update(lambda e: self._safe(lambda: self._on_many(e)))
+        for key, spec in (("map_resolution", RESOLUTION_SPEC), ("map_extent", EXTENT_SPEC),
+                          ("map_heading", HEADING_DEG_SPEC), ("map_duration", DURATION_SPEC)):
+            h = getattr(self, key)
+            h.on_update(lambda e, k=key, hh=h, sp=spec: self._safe(lambda: self._on_map_number(e, k, hh, sp)))
+        for key in ("map_show", "map_follow"):
+            h = getattr(self, key)
+            h.on_update(lambda e, k=key, hh=h: self._safe(lambda: self._on_map_bool(e, k, hh)))
+        self.map_solver.on_update(lambda e: self._safe(lambda: self._on_map_solver(e)))
+        self.map_compute.on_click(lambda e: self._safe(lambda: self._submit(ComputeMap(origin=e.client_id))))
         for kind, button in self.exports.items():
             button.on_click(lambda e, k=kind: self._safe(lambda: self._submit(Export(kind=k, origin=e.client_id))))
         self.defaults.on_click(lambda e: self._safe(lambda: self._submit(
@@ -308,6 +357,82 @@ class ControlPanel:
             return
         self._last["many"] = value
         self._submit(SetManyStarts(enabled=value, origin=event.client_id))
+
+    # -- convergence map ------------------------------------------------------------------------
+    def _map_request(self, origin: int | None) -> SetMapOptions:
+        L = self._last
+        return SetMapOptions(show=L["map_show"], resolution=int(L["map_resolution"]), extent=float(L["map_extent"]),
+                             follow_start=L["map_follow"], heading=math.radians(float(L["map_heading"])),
+                             solver=L["map_solver"], duration=float(L["map_duration"]), origin=origin)
+
+    def _on_map_number(self, event: viser.GuiEvent, key: str, handle: Any, spec: NumberSpec) -> None:
+        raw = handle.value
+        try:
+            value = spec.coerce(raw)
+        except Rejected as exc:
+            self._write(handle, self._last[key])
+            self._tell(event.client, "Value ignored", f"{handle.label}: {exc}")
+            return
+        if value != raw:
+            self._write(handle, value)
+        if value == self._last[key]:
+            return
+        self._last[key] = value
+        self._submit(self._map_request(event.client_id))
+
+    def _on_map_bool(self, event: viser.GuiEvent, key: str, handle: Any) -> None:
+        value = handle.value
+        if not isinstance(value, bool):
+            self._write(handle, bool(self._last[key]))
+            self._tell(event.client, "Value ignored", f"{handle.label}: {value!r} is not a boolean")
+            return
+        if key == "map_follow":
+            self.map_heading.disabled = value
+            if not value:
+                # Fix the heading the number shows (the start gizmo's, while it was followed).
+                try:
+                    self._last["map_heading"] = HEADING_DEG_SPEC.coerce(self.map_heading.value)
+                except Rejected:
+                    pass
+        self._last[key] = value
+        self._submit(self._map_request(event.client_id))
+
+    def _on_map_solver(self, event: viser.GuiEvent) -> None:
+        try:
+            value = choice(self.map_solver.value, MAP_SOLVERS)
+        except Rejected as exc:
+            self._write(self.map_solver, self._last["map_solver"])
+            self._tell(event.client, "Value ignored", f"Map solver: {exc}")
+            return
+        self._last["map_solver"] = value
+        self._submit(self._map_request(event.client_id))
+
+    def show_map(self, *, progress: float, computing: bool, status: str, legend: str, options: SetMapOptions,
+                 start_heading: float) -> None:
+        """Progress bar, status, legend and the map controls as the loop uses them."""
+        with self._lock, self._syncing():
+            pct = float(min(100.0, max(0.0, progress)))
+            if self.map_progress.value != pct:
+                self.map_progress.value = pct
+            if self.map_progress.animated != computing:
+                self.map_progress.animated = computing
+            if self.map_status.content != status:
+                self.map_status.content = status
+            if self.map_legend.content != legend:
+                self.map_legend.content = legend
+            heading_deg = math.degrees(start_heading if options.follow_start else options.heading)
+            values = {"map_show": options.show, "map_resolution": float(options.resolution),
+                      "map_extent": float(options.extent), "map_follow": options.follow_start,
+                      "map_solver": options.solver, "map_duration": float(options.duration)}
+            for key, value in values.items():
+                h = getattr(self, key)
+                if h.value != value:
+                    h.value = value
+                self._last[key] = value
+            if options.follow_start and abs(self.map_heading.value - heading_deg) > 1e-9:
+                self.map_heading.value = heading_deg
+            if self.map_heading.disabled != options.follow_start:
+                self.map_heading.disabled = options.follow_start
 
     def _on_preset(self, event: viser.GuiEvent) -> None:
         options = tuple(self._presets) + (CUSTOM_PRESET,)

@@ -5,7 +5,9 @@ Node names (browser tests rely on them): ``/robot`` (the differential-drive body
 ``/target_2``, ``/target_3``, ...), ``/ghosts`` and ``/ghosts_path`` (the N-step
 prediction, drawn just above the chassis), ``/trail/<i>``
 (the travelled path, in chunks), ``/preview`` (the last complete closed-loop preview) and
-``/preview_partial`` (a preview still being computed). z is up; the robot drives on z = 0.
+``/preview_partial`` (a preview still being computed); ``/map`` is the convergence-map
+overlay (drawn by :class:`app.map_overlay.MapOverlay`, just below the grid at z < 0). z is
+up; the robot drives on z = 0.
 
 Only the simulation loop calls the ``set_*`` methods (inside ``server.atomic()``); the
 gizmo callbacks are forwarded to the control panel, which turns them into requests.

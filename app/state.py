@@ -16,6 +16,13 @@ Data flow (one way)::
   newer one is requested (generation counter), and partial paths are published every
   ~50 ms so a slow solver still gives immediate feedback. The loop renders only the
   newest generation.
+* The convergence map (:mod:`app.map_overlay`) follows the same rules in its own
+  :class:`~app.map_overlay.MapWorker`: while "Show map" is on, the loop compares the map
+  it last requested with what the current state asks for (first target, start heading or
+  a fixed one, solver, tuning, resolution, extent, duration) after every batch of
+  requests and, when they differ, submits a new job, which cancels the running one. The
+  previous map stays on the ground until the new one is complete (the status says it is
+  out of date). Progress and the result come back through the inbox like previews.
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ from polarmpc_core.metrics import CONV_RHO, CONV_THETA
 
 from .export import config_json, export_filename, live_trajectory, trajectory_csv, trajectory_json
 from .geometry import Pose, lerp_pose
+from .map_overlay import DURATION_SPEC, EXTENT_SPEC, HEADING_DEG_SPEC, MAP_SOLVERS, RESOLUTION_SPEC, MapJob, \
+    MapOverlay, MapUpdate, MapWorker, legend_markdown, status_markdown
 from .plots import LiveBuffer, LivePlots, PlotSeries
 from .presets import SolverName
 from .race import RACE_CHOICES, RACE_COLORS, BatchJob, BatchResult, BatchWorker, RaceEntry, RaceScene, race_entries, \
@@ -45,6 +54,8 @@ from .record import record_trajectories
 from .sim import GhostKind, Stepper, StepRecord, build_controller, n_samples, predict_poses, records_to_trajectory
 
 if TYPE_CHECKING:  # panel imports the request types from here
+    from polarmpc_core.maps import ConvergenceMap
+
     from .panel import ControlPanel
     from .scene import SceneView
 
@@ -68,6 +79,8 @@ __all__ = [
     "StopRace",
     "KeepTuning",
     "SetManyStarts",
+    "SetMapOptions",
+    "ComputeMap",
     "Request",
     "PreviewJob",
     "PreviewResult",
@@ -219,9 +232,38 @@ class SetManyStarts(_Request):
     count: int = 16
 
 
+@dataclass(frozen=True, kw_only=True)
+class SetMapOptions(_Request):
+    """Convergence-map settings (the loop clamps them again; NaN/inf are rejected).
+
+    Attributes:
+        show: Show the overlay (and keep it up to date with the target and the tuning).
+        resolution: Cells per side.
+        extent: Half-width of the square around the first target (m).
+        follow_start: Every cell starts with the /start gizmo's heading; else ``heading``.
+        heading: Fixed start heading (rad), used when ``follow_start`` is False.
+        solver: ``"tuning"`` (the Tuning folder's solver) or a solver name.
+        duration: Simulated seconds per cell at most.
+    """
+
+    show: bool
+    resolution: int = 24
+    extent: float = 1.5
+    follow_start: bool = True
+    heading: float = 0.0
+    solver: str = "constant"
+    duration: float = 20.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class ComputeMap(_Request):
+    """Compute the map now (and show it), even if the one shown is up to date."""
+
+
 Request = Union[
     SetParam, SetSolver, SetConfig, SetPose, AddTarget, RemoveTarget, TogglePlay, SetPlaying, StepOnce,
-    ResetRun, SetSpeed, SetGhosts, Export, StartRace, StopRace, SetManyStarts, KeepTuning,
+    ResetRun, SetSpeed, SetGhosts, Export, StartRace, StopRace, SetManyStarts, KeepTuning, SetMapOptions,
+    ComputeMap,
 ]
 
 
@@ -346,6 +388,27 @@ class PreviewWorker:
         self._deliver(PreviewResult(job.generation, traj.poses, True, traj, metrics, _now() - t0, job.t_request))
 
 
+def _map_fields(o: SetMapOptions) -> tuple:
+    return (o.show, o.resolution, o.extent, o.follow_start, o.heading, o.solver, o.duration)
+
+
+def _strict_bool(value: object, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name}: expected true or false, got {value!r}")
+    return value
+
+
+def _finite(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(float(value)):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _bad_solver(value: object) -> str:
+    raise ValueError(f"solver: expected one of {', '.join(MAP_SOLVERS)}, got {value!r}")
+
+
 def _race_active_end(traj: Trajectory) -> float:
     """When a racer came to rest for good (+0.5 s), or the end of its run."""
     d = np.abs(np.diff(traj.poses, axis=0)).sum(axis=1)
@@ -401,6 +464,21 @@ class Snapshot:
     many_count: int = 0
     many_complete: bool = False
     many_converged: int = 0
+    map_on: bool = False
+    map_generation: int = 0
+    map_rendered: int = -1
+    """Generation of the map on the ground (-1: none)."""
+    map_done: int = 0
+    map_total: int = 0
+    map_progress: float = 0.0
+    """Percent shown by the progress bar."""
+    map_visible: bool = False
+    map_cells: int = 0
+    map_converged: int = 0
+    map_error: str | None = None
+    map_resolution: int = 24
+    map_extent: float = 1.5
+    map_solver: str = "constant"
 
 
 _MAX_EXPORT_ROWS = 200_000  # live samples kept for the trajectory export
@@ -498,6 +576,17 @@ class AppLoop:
         self._many_count = 16
         self._many_gen = 0
         self._many_result: BatchResult | None = None
+        # Convergence map (app/map_overlay.py).
+        self._map_overlay = MapOverlay(server)
+        self._map_worker = MapWorker(self._deliver_map)
+        self._map_updates: list[MapUpdate] = []
+        self._map_opts = SetMapOptions(show=False)
+        self._map_gen = 0
+        self._map_job: MapJob | None = None  # the newest job submitted
+        self._map_result: ConvergenceMap | None = None  # newest complete map (any generation)
+        self._map_result_gen = -1
+        self._map_progress: MapUpdate | None = None  # newest update of the current generation
+        self._map_error: str | None = None
         self._reset_run()
         self._thread = threading.Thread(target=self._run, name="polarmpc-loop", daemon=True)
 
@@ -514,6 +603,7 @@ class AppLoop:
         self._worker.stop()
         self._race_worker.stop()
         self._many_worker.stop()
+        self._map_worker.stop()
 
     def submit(self, request: Request) -> None:
         """Queue a request (thread-safe; never blocks on the loop)."""
@@ -546,6 +636,11 @@ class AppLoop:
         return self.wait_for(
             lambda s: s.applied >= submitted and s.preview_rendered == s.preview_generation, timeout
         )
+
+    def _deliver_map(self, update: MapUpdate) -> None:
+        with self._inbox_lock:
+            self._map_updates.append(update)
+        self._wake.set()
 
     def _deliver_batch(self, kind: str, result: BatchResult) -> None:
         with self._inbox_lock:
@@ -602,6 +697,7 @@ class AppLoop:
             requests, self._inbox = self._inbox, []
             results, self._results = self._results, []
             batches, self._batch_results = self._batch_results, []
+            map_updates, self._map_updates = self._map_updates, []
         dirty: set[str] = set()
         preview_t: float | None = None
         for r in requests:
@@ -615,6 +711,8 @@ class AppLoop:
                 self._request_race(dirty)
             if self._many_on:
                 self._request_many()
+        self._maybe_request_map(dirty)
+        self._take_map_updates(map_updates, dirty)
         for kind, res in batches:
             if kind == "race" and res.generation == self._race_gen and self._race_keys is not None:
                 if self._race_result is None:
@@ -676,6 +774,10 @@ class AppLoop:
                     self._race_scene.set_many(self._many_result.trajectories)
                 else:
                     self._race_scene.clear_many()
+            if "map" in dirty:
+                self._render_map()
+            if {"map_status", "map_options"} & dirty:
+                self._render_map_status()
             if slow_due or not self._playing or {"reset", "step"} & dirty:
                 self._last_slow = now
                 self._scene.trail.render()
@@ -703,6 +805,7 @@ class AppLoop:
             self._panel.remember_poses(self._start, self._targets)
             self._render_plots()
             self._panel.show_status(self._status_markdown())
+            self._render_map_status()
         self._publish()
 
     # -- requests ----------------------------------------------------------------------------
@@ -794,6 +897,15 @@ class AppLoop:
                 self._many_worker.cancel(self._many_gen)
                 self._many_result = None
             dirty.add("many")
+            return False
+        if isinstance(r, SetMapOptions):
+            self._apply_map_options(r, dirty)
+            return False
+        if isinstance(r, ComputeMap):
+            if not self._map_opts.show:
+                self._map_opts = dataclasses.replace(self._map_opts, show=True)
+                dirty.update({"map", "map_options"})
+            self._request_map(dirty)
             return False
         raise TypeError(f"unknown request {r!r}")
 
@@ -900,6 +1012,103 @@ class AppLoop:
             self._generation, self._solver, self._config, self._start, tuple(self._targets),
             self._preview_duration, t_request,
         ))
+
+    # -- the convergence map ----------------------------------------------------------------
+    def _apply_map_options(self, r: SetMapOptions, dirty: set[str]) -> None:
+        try:
+            opts = SetMapOptions(
+                show=_strict_bool(r.show, "show"),
+                resolution=int(RESOLUTION_SPEC.coerce(r.resolution)),
+                extent=float(EXTENT_SPEC.coerce(r.extent)),
+                follow_start=_strict_bool(r.follow_start, "follow_start"),
+                heading=math.radians(float(HEADING_DEG_SPEC.coerce(math.degrees(_finite(r.heading, "heading"))))),
+                solver=r.solver if isinstance(r.solver, str) and r.solver in MAP_SOLVERS else _bad_solver(r.solver),
+                duration=float(DURATION_SPEC.coerce(r.duration)),
+            )
+        except ValueError as exc:
+            self._notify(r.origin, "Map setting ignored", str(exc), "yellow")
+            dirty.add("map_options")  # show the tabs the settings in use
+            return
+        if _map_fields(opts) != _map_fields(r):
+            dirty.add("map_options")  # something was clamped: show the tabs the value used
+        was_computing = self._map_computing()
+        self._map_opts = opts
+        if was_computing and not opts.show:
+            # Hidden part-way: stop computing (showing it again starts afresh). A finished
+            # map is kept, so showing it again with nothing changed costs nothing.
+            self._map_worker.cancel()
+            self._map_job = None
+            self._map_progress = None
+        dirty.update({"map", "map_status"})
+
+    def _map_wanted(self) -> MapJob:
+        """The job the current state asks for (generation not yet assigned)."""
+        o = self._map_opts
+        heading = self._start[2] if o.follow_start else o.heading
+        solver = self._solver if o.solver == "tuning" else o.solver
+        return MapJob(self._map_gen + 1, tuple(float(v) for v in self._targets[0]), o.extent,  # type: ignore[arg-type]
+                      o.resolution, float(heading), solver, self._config, o.duration)
+
+    def _maybe_request_map(self, dirty: set[str]) -> None:
+        if not self._map_opts.show:
+            return
+        want = self._map_wanted()
+        if self._map_job is None or dataclasses.replace(self._map_job, generation=want.generation) != want:
+            self._request_map(dirty, want)
+
+    def _request_map(self, dirty: set[str], job: MapJob | None = None) -> None:
+        job = job or self._map_wanted()
+        self._map_gen = job.generation
+        self._map_job = job
+        self._map_error = None
+        self._map_progress = MapUpdate(job.generation, 0, job.resolution ** 2, 0.0)
+        self._map_worker.submit(job)
+        dirty.add("map_status")
+
+    def _take_map_updates(self, updates: list[MapUpdate], dirty: set[str]) -> None:
+        for u in updates:
+            if u.generation != self._map_gen or self._map_job is None:
+                continue  # an abandoned computation's last words
+            self._map_progress = u
+            if u.error is not None:
+                self._map_error = u.error
+                self._notify(None, "Convergence map failed", u.error, "red")
+            elif u.result is not None:
+                self._map_result, self._map_result_gen = u.result, u.generation
+                dirty.add("map")
+            dirty.add("map_status")
+
+    def _map_computing(self) -> bool:
+        p = self._map_progress
+        return self._map_opts.show and self._map_job is not None and p is not None and not p.final
+
+    def _render_map(self) -> None:
+        if self._map_opts.show and self._map_result is not None:
+            self._map_overlay.show(self._map_result)
+        else:
+            self._map_overlay.hide()
+
+    def _render_map_status(self) -> None:
+        p = self._map_progress
+        o = self._map_opts
+        computing = self._map_computing()
+        done, total, elapsed = (p.done, p.total, p.elapsed) if p is not None else (0, 0, 0.0)
+        pct = 100.0 if not computing and self._map_result_gen == self._map_gen and self._map_result is not None \
+            else (100.0 * done / total if total else 0.0)
+        solver = self._map_job.solver if self._map_job is not None else (self._solver if o.solver == "tuning"
+                                                                         else o.solver)
+        self._panel.show_map(
+            progress=pct, computing=computing,
+            status=status_markdown(on=o.show, solver=solver, done=done, total=total, elapsed=elapsed,
+                                   result=self._map_result if o.show else None, computing=computing,
+                                   error=self._map_error, stale=self._map_result_gen != self._map_gen),
+            legend=legend_markdown(self._map_result if o.show else None),
+            options=o, start_heading=self._start[2],
+        )
+
+    def map_result(self) -> ConvergenceMap | None:
+        """The newest complete map (tests; loop thread or after the loop has settled)."""
+        return self._map_result
 
     # -- the live run -----------------------------------------------------------------------
     def _reset_run(self) -> None:
@@ -1142,7 +1351,26 @@ class AppLoop:
             many_complete=bool(self._many_result is not None and self._many_result.complete),
             many_converged=(sum(bool(m is not None and m.converged) for m in self._many_result.metrics)
                             if self._many_result is not None else 0),
+            **self._map_snapshot(),
         )
         with self._snapshot_cond:
             self._snapshot = snap
             self._snapshot_cond.notify_all()
+
+    def _map_snapshot(self) -> dict:
+        p = self._map_progress
+        m = self._map_result
+        done, total = (p.done, p.total) if p is not None else (0, 0)
+        complete = m is not None and self._map_result_gen == self._map_gen
+        return dict(
+            map_on=self._map_opts.show, map_generation=self._map_gen,
+            map_rendered=self._map_result_gen if self._map_overlay.visible else -1,
+            map_done=total if complete else done, map_total=total,
+            map_progress=self._panel.map_progress.value,
+            map_visible=self._map_overlay.visible,
+            map_cells=int(m.t_conv.size) if m is not None else 0,
+            map_converged=int(m.converged.sum()) if m is not None else 0,
+            map_error=self._map_error,
+            map_resolution=self._map_opts.resolution, map_extent=self._map_opts.extent,
+            map_solver=self._map_opts.solver,
+        )
