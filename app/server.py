@@ -23,6 +23,7 @@ from typing import Callable, Sequence, TextIO
 import viser
 
 from polarmpc_core import MPCConfig
+from polarmpc_core.scenarios import MAX_FILE_BYTES
 
 from .geometry import Pose
 from .panel import ControlPanel
@@ -246,9 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     solver: SolverName | None = None
     if args.config:
         try:
+            size = Path(args.config).stat().st_size
+        except OSError:
+            size = 0  # load_config_file reports the missing or unreadable file
+        if size > MAX_FILE_BYTES:
+            err(f"config file {args.config!r} is larger than {MAX_FILE_BYTES // (1024 * 1024)} MiB")
+            return 2
+        try:
             config, solver = load_config_file(args.config)
         except ValueError as exc:
-            err(str(exc))
+            err(" ".join(str(exc).split()))
+            return 2
+        except RecursionError:  # json.loads on deeply nested lists (the parser recurses)
+            err(f"config file {args.config!r} is nested too deeply")
             return 2
     try:
         handle = start(args.host, args.port, config=config, solver=solver)

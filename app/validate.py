@@ -103,10 +103,13 @@ def planar_pose(position: Any, wxyz: Any, limit: float = POSE_LIMIT) -> tuple[Po
         raise Rejected(f"gizmo pose must be 3 + 4 numbers, got shapes {p.shape} and {q.shape}")
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise Rejected("gizmo pose must be finite")
-    norm = float(np.linalg.norm(q))
-    if norm < 1e-9:
+    # Scale by the largest component first: the norm of (1e300, ...) overflows to inf and
+    # q / inf would silently become the zero quaternion.
+    big = float(np.max(np.abs(q)))
+    if big == 0.0 or float(np.linalg.norm(q / big)) * big < 1e-9:
         raise Rejected("gizmo orientation is a zero quaternion")
-    q = q / norm
+    q = q / big
+    q = q / float(np.linalg.norm(q))
     x = min(limit, max(-limit, float(p[0])))
     y = min(limit, max(-limit, float(p[1])))
     yaw = wxyz_to_yaw(q)

@@ -45,6 +45,23 @@ _INT_FIELDS = ("N", "substeps")
 _BOOL_FIELDS = ("input_constraints", "schur")
 
 
+def _short(value: Any, limit: int = 120) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a hostile file can hold megabytes)."""
+    try:
+        text = repr(value)
+    except Exception:  # noqa: BLE001 - e.g. RecursionError on a self-referencing list
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _real_array(value: Any) -> np.ndarray:
+    """``value`` as a float array; complex, string, bool and object values raise TypeError."""
+    raw = np.array(value)
+    if raw.dtype.kind not in "iuf":
+        raise TypeError(f"not real numbers: dtype {raw.dtype}")
+    return raw.astype(float)
+
+
 def _range_text(name: str) -> str:
     lo, hi, lo_in, hi_in = _RANGES[name]
     return f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
@@ -52,13 +69,16 @@ def _range_text(name: str) -> str:
 
 def _check_number(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number in {_range_text(name)}, got {value!r}")
-    value = float(value)
+        raise ValueError(f"{name} must be a number in {_range_text(name)}, got {_short(value)}")
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond float range (JSON allows any number of digits)
+        raise ValueError(f"{name} must be in {_range_text(name)}, got an integer beyond float range") from None
     lo, hi, lo_in, hi_in = _RANGES[name]
     ok = math.isfinite(value) and (value >= lo if lo_in else value > lo)
     ok = ok and (value <= hi if hi_in else value < hi)
     if not ok:
-        raise ValueError(f"{name} must be in {_range_text(name)}, got {value!r}")
+        raise ValueError(f"{name} must be in {_range_text(name)}, got {_short(value)}")
     return value
 
 
@@ -66,7 +86,7 @@ def _check_int(name: str, value: Any) -> int:
     if isinstance(value, (float, np.floating)) and math.isfinite(value) and value == int(value):
         value = int(value)
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer in {_range_text(name)}, got {value!r}")
+        raise ValueError(f"{name} must be an integer in {_range_text(name)}, got {_short(value)}")
     _check_number(name, value)
     return int(value)
 
@@ -75,19 +95,19 @@ def _as_weight(name: str, value: Any, n: int, definite: bool) -> np.ndarray:
     kind = "positive definite" if definite else "positive semidefinite"
     what = f"{name} must be a symmetric {kind} {n}x{n} matrix or a length-{n} diagonal"
     try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what}, got {value!r}") from None
+        arr = _real_array(value)
+    except (TypeError, ValueError, OverflowError, RecursionError):
+        raise ValueError(f"{what}, got {_short(value)}") from None
     if arr.shape == (n,):
         arr = np.diag(arr)
     if arr.shape != (n, n):
         raise ValueError(f"{what}, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} with finite entries, got {arr.tolist()}")
+        raise ValueError(f"{what} with finite entries, got {_short(arr.tolist())}")
     if np.max(np.abs(arr)) > _WEIGHT_MAX:
         raise ValueError(f"{what} with entries in [-{_WEIGHT_MAX:g}, {_WEIGHT_MAX:g}]")
     if not np.allclose(arr, arr.T, rtol=0.0, atol=1e-12 * max(1.0, np.max(np.abs(arr)))):
-        raise ValueError(f"{what}; it is not symmetric: {arr.tolist()}")
+        raise ValueError(f"{what}; it is not symmetric: {_short(arr.tolist())}")
     arr = 0.5 * (arr + arr.T)
     lam = np.linalg.eigvalsh(arr)
     scale = max(1.0, float(np.max(np.abs(lam))))
@@ -181,10 +201,10 @@ class MPCConfig:
         for name in _BOOL_FIELDS:
             value = getattr(self, name)
             if not isinstance(value, (bool, np.bool_)):
-                raise ValueError(f"{name} must be true or false, got {value!r}")
+                raise ValueError(f"{name} must be true or false, got {_short(value)}")
             put(name, bool(value))
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {_short(self.mode)}")
         if self.k_max <= self.eps:
             raise ValueError(f"k_max must be greater than eps = {self.eps:g}, got {self.k_max:g}")
         put("Q", _as_weight("Q", self.Q, 3, definite=False))
@@ -197,11 +217,11 @@ class MPCConfig:
             f"eps <= k_rho, k_alpha - k_rho >= eps, k_beta <= -eps and |k| <= k_max = {self.k_max:g}"
         )
         try:
-            k = np.array(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"{msg}, got {value!r}") from None
+            k = _real_array(value)
+        except (TypeError, ValueError, OverflowError, RecursionError):
+            raise ValueError(f"{msg}, got {_short(value)}") from None
         if k.shape != (3,) or not np.all(np.isfinite(k)):
-            raise ValueError(f"{msg}, got {value!r}")
+            raise ValueError(f"{msg}, got {_short(value)}")
         kr, ka, kb = (float(v) for v in k)
         tol = 1e-12
         if (
@@ -210,7 +230,7 @@ class MPCConfig:
             or kb > -self.eps + tol
             or np.max(np.abs(k)) > self.k_max + tol
         ):
-            raise ValueError(f"{msg}, got {k.tolist()}")
+            raise ValueError(f"{msg}, got {_short(k.tolist())}")
         return (kr, ka, kb)
 
     # -- derived quantities -------------------------------------------------------------
@@ -264,6 +284,8 @@ class MPCConfig:
             data = json.loads(text, parse_constant=_reject_constant)
         except json.JSONDecodeError as exc:
             raise ValueError(f"config is not valid JSON: {exc}") from None
+        except RecursionError:
+            raise ValueError("config is nested too deeply") from None
         return cls.from_dict(data)
 
     def __eq__(self, other: object) -> bool:

@@ -21,8 +21,10 @@ measurement noise pushes the measured ``rho`` over ``2 rho_rot`` every few secon
 MPC re-engages on a bearing that is pure noise (measured: heading excursions of 0.5 rad
 and runs that end outside the convergence region).
 
-Safe fallback (SPEC §7): when the gain solver raises, reports failure, or returns
-non-finite gains or gains that break the stability constraints or the gain box, the step
+Safe fallback (SPEC §7): when the gain solver raises, reports failure, returns something
+that is not a :class:`GainResult` with three real gains, returns non-finite gains or gains
+that break the stability constraints or the gain box, or (with ``solve_timeout``) returns
+after its time budget, the step
 uses the previous step's gains, else ``config.default_gains``, else stops; every such
 step increments :attr:`fallbacks` and its ``Command.status`` starts with ``"fallback"``.
 Whatever happens, the returned ``v`` and ``omega`` are finite and within the limits.
@@ -246,6 +248,11 @@ class PolarMPC(_PolarController):
     solve_fn : callable, optional
         ``solve_fn(x, config, warm_start) -> GainResult`` replacing the built-in solver
         (used for failure injection).
+    solve_timeout : float, optional
+        Time budget of one gain solve in seconds, in (0, 3600]. A solve that takes longer
+        is treated as a failure: its gains are discarded and the step falls back (previous
+        gains, else default gains, else stop) and is counted. The budget is checked after
+        the solve returns; a running solve is not interrupted. None (default): no budget.
     **solver_options
         Passed to the solver.
     """
@@ -256,12 +263,19 @@ class PolarMPC(_PolarController):
         solver: str = "exact",
         *,
         solve_fn: SolveFn | None = None,
+        solve_timeout: float | None = None,
         **solver_options: object,
     ) -> None:
         from .gains import SOLVERS
 
-        if solver not in SOLVERS:
+        if not isinstance(solver, str) or solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        if solve_timeout is not None:
+            ok = not isinstance(solve_timeout, bool) and isinstance(solve_timeout, (int, float, np.integer, np.floating))
+            if not (ok and math.isfinite(solve_timeout) and 0.0 < solve_timeout <= 3600.0):
+                raise ValueError(f"solve_timeout must be None or a number of seconds in (0, 3600], got {solve_timeout!r}")
+            solve_timeout = float(solve_timeout)
+        self.solve_timeout: float | None = solve_timeout
         self.solver = solver
         self.name = f"mpc-{solver}" if solve_fn is None else "mpc-custom"
         self._solve_fn = solve_fn
@@ -283,18 +297,29 @@ class PolarMPC(_PolarController):
         except Exception as exc:  # noqa: BLE001 - any solver failure must fall back
             res, reason = None, f"solver raised {type(exc).__name__}"
         elapsed = time.perf_counter() - t0
-        if res is not None and not reason:
-            if not isinstance(res, GainResult):
-                reason = "solver returned no GainResult"
-            elif not res.ok:
-                reason = f"solver status {res.status}"
-            elif not is_feasible(res.gains, x, c, input_constraints=False):
-                reason = "solver returned non-finite or infeasible gains"
-        if reason:
+        if not reason:  # (a solver returning None is a failure too, not an AssertionError)
+            reason = self._check_result(res, x, elapsed)
+        if reason or not isinstance(res, GainResult):
             return self._fallback(e, x, reason, elapsed)
-        assert res is not None
         self._last, self._gains = res, np.array(res.gains, dtype=float)
-        return self._command(e, self._gains, res.status, elapsed, res.iterations, False)
+        iters = res.iterations if isinstance(res.iterations, int) else 0
+        return self._command(e, self._gains, str(res.status), elapsed, iters, False)
+
+    def _check_result(self, res: object, x: np.ndarray, elapsed: float) -> str:
+        """Why ``res`` must not be used ("" when it may)."""
+        if not isinstance(res, GainResult):
+            return "solver returned no GainResult"
+        if self.solve_timeout is not None and elapsed > self.solve_timeout:
+            return f"solver took {1e3 * elapsed:.0f} ms, over its {1e3 * self.solve_timeout:g} ms budget"
+        try:
+            if not res.ok:
+                return f"solver status {res.status}"
+            k = np.asarray(res.gains)
+            if k.dtype.kind not in "iuf" or not is_feasible(k.astype(float), x, self.config, input_constraints=False):
+                return "solver returned non-finite or infeasible gains"
+        except Exception as exc:  # noqa: BLE001 - a malformed result is a failure, not a crash
+            return f"solver returned a malformed result ({type(exc).__name__})"
+        return ""
 
     def _fallback(self, e: PolarError, x: np.ndarray, reason: str, elapsed: float) -> Command:
         self.fallbacks += 1
@@ -328,8 +353,10 @@ class ConstantGain(PolarMPC):
     def __init__(self, config: MPCConfig | None = None, gains: object = None) -> None:
         if config is None:
             config = MPCConfig()
+        if not isinstance(config, MPCConfig):
+            raise ValueError(f"config must be an MPCConfig, got {type(config).__name__}")
         if gains is not None:
-            config = config.replace(default_gains=tuple(np.asarray(gains, dtype=float).tolist()))
+            config = config.replace(default_gains=gains)  # validated (and named) by MPCConfig
         super().__init__(config, solve_fn=self._constant)
         self.name = "constant"
 

@@ -31,8 +31,11 @@ def as_pose(value: object, name: str = "pose") -> tuple[float, float, float]:
         If ``value`` is not three finite numbers, or its position exceeds 1e6 m.
     """
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iuf":  # complex, strings, objects: not "three real numbers"
+            raise TypeError
+        arr = raw.astype(float)
+    except (TypeError, ValueError, OverflowError, RecursionError):
         raise ValueError(f"{name} must be three finite numbers (x, y, theta), got {value!r}") from None
     if arr.shape != (3,):
         raise ValueError(f"{name} must be three numbers (x, y, theta), got shape {arr.shape}")

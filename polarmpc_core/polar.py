@@ -13,7 +13,7 @@ from typing import Literal
 
 import numpy as np
 
-from .kinematics import wrap_angle
+from .kinematics import as_pose, wrap_angle
 
 __all__ = ["PolarError", "polar_error", "polar_error_paper", "FORWARD", "BACKWARD"]
 
@@ -97,18 +97,28 @@ def polar_error(
     Returns
     -------
     PolarError
+
+    Raises
+    ------
+    ValueError
+        If ``pose`` or ``target`` is not three finite numbers (|value| <= 1e6), or
+        ``case``, ``prev_case`` or ``hysteresis`` is invalid.
     """
-    px, py, th = (float(v) for v in pose)  # type: ignore[union-attr]
-    tx, ty, tth = (float(v) for v in target)  # type: ignore[union-attr]
-    if case not in (None, FORWARD, BACKWARD):
-        raise ValueError(f"case must be 1 (forward), -1 (backward) or None, got {case!r}")
-    return PolarError(*_polar(px, py, th, tx, ty, tth, case, prev_case, hysteresis))
+    px, py, th = as_pose(pose, "pose")
+    tx, ty, tth = as_pose(target, "target")
+    for name, value in (("case", case), ("prev_case", prev_case)):
+        if value is not None and (isinstance(value, bool) or value not in (FORWARD, BACKWARD)):
+            raise ValueError(f"{name} must be 1 (forward), -1 (backward) or None, got {value!r}")
+    if isinstance(hysteresis, bool) or not isinstance(hysteresis, (int, float, np.integer, np.floating)) \
+            or not 0.0 <= float(hysteresis) <= 1.5:
+        raise ValueError(f"hysteresis must be a number in [0, 1.5], got {hysteresis!r}")
+    return PolarError(*_polar(px, py, th, tx, ty, tth, case, prev_case, float(hysteresis)))
 
 
 def polar_error_paper(pose: object, target: object) -> PolarError:
     """The paper's literal eq. (5)-(8): robot minus target. **Wrong**; see the module doc."""
-    px, py, th = (float(v) for v in pose)  # type: ignore[union-attr]
-    tx, ty, tth = (float(v) for v in target)  # type: ignore[union-attr]
+    px, py, th = as_pose(pose, "pose")
+    tx, ty, tth = as_pose(target, "target")
     # Robot minus target is target minus robot mirrored through the robot: pass a
     # "target" reflected about the robot position to the correct routine.
     return PolarError(*_polar(px, py, th, 2 * px - tx, 2 * py - ty, tth, None, None, 0.0))

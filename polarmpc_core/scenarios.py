@@ -66,8 +66,10 @@ def _pose(value: Any, where: str) -> tuple[float, float, float]:
     for v in value:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ValueError(f"{where} must hold numbers, got {v!r}")
-        if not math.isfinite(v) or abs(v) > _COORD_MAX:
-            raise ValueError(f"{where} must hold finite numbers with |value| <= {_COORD_MAX:g}, got {v!r}")
+        # abs() first: math.isfinite() of an integer beyond float range raises OverflowError.
+        if abs(v) > _COORD_MAX or not math.isfinite(v):
+            shown = f"an integer of {v.bit_length()} bits" if isinstance(v, int) else repr(v)
+            raise ValueError(f"{where} must hold finite numbers with |value| <= {_COORD_MAX:g}, got {shown}")
         out.append(float(v))
     return (out[0], out[1], out[2])
 
