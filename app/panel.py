@@ -83,7 +83,7 @@ def _config_values(config: MPCConfig) -> dict[str, float | int]:
     return {
         "Q0": float(config.Q[0, 0]), "Q1": float(config.Q[1, 1]), "Q2": float(config.Q[2, 2]),
         "R0": float(config.R[0, 0]), "R1": float(config.R[1, 1]),
-        "N": int(config.N), "T": float(config.T), "v_max": float(config.v_max), "w_max": float(config.w_max),
+        "N": float(config.N), "T": float(config.T), "v_max": float(config.v_max), "w_max": float(config.w_max),
         "eps": float(config.eps), "k_max": float(config.k_max),
     }
 
@@ -315,9 +315,13 @@ class ControlPanel:
             self._write(handle, self._last[key])
             self._tell(event.client, "Value ignored", f"{_LABELS[key][0]}: {exc}")
             return
-        if value != raw or type(value) is not type(raw):
-            self._write(handle, value)  # show every tab the value actually used
-        self._last[key] = value
+        # N is integer-valued but float-typed on the viser side: viser casts a client's value
+        # to the handle's type and broadcasts it before this callback runs, and an int of
+        # 1e300 cannot be encoded, which disconnects every other tab.
+        shown = float(value) if key == "N" else value
+        if shown != raw or type(shown) is not type(raw):
+            self._write(handle, shown)  # show every tab the value actually used
+        self._last[key] = shown
         self._submit(SetParam(name=key, value=value, origin=event.client_id))  # type: ignore[arg-type]
 
     def _on_speed(self, event: viser.GuiEvent) -> None:
@@ -456,16 +460,20 @@ class ControlPanel:
 
     def _on_gizmo(self, key: GizmoKey, handle: viser.TransformControlsHandle,
                   event: viser.TransformControlsEvent) -> None:
+        if handle._impl.removed:  # a drag still in flight for a target removed meanwhile
+            return
         try:
             pose, changed = planar_pose(handle.position, handle.wxyz)
         except Rejected as exc:
             last = self._last_pose.get(key)
             if last is not None:
-                place_gizmo(handle, last)
+                with contextlib.suppress(RuntimeError):  # the loop may remove it meanwhile
+                    place_gizmo(handle, last)
             self._tell(event.client, "Pose ignored", str(exc))
             return
         if changed:
-            place_gizmo(handle, pose)  # keep the gizmo on the ground plane, inside the limits
+            with contextlib.suppress(RuntimeError):  # the loop may remove it meanwhile
+                place_gizmo(handle, pose)  # keep the gizmo on the ground plane, inside the limits
         self._last_pose[key] = pose
         self._submit(SetPose(kind=key[0], index=key[1], pose=pose, origin=event.client_id))
 

@@ -18,6 +18,7 @@ from typing import Any, Literal, Mapping
 import numpy as np
 
 from polarmpc_core import MPCConfig
+from polarmpc_core.scenarios import MAX_FILE_BYTES
 
 from .validate import NumberSpec
 
@@ -82,6 +83,8 @@ def _reject_constant(name: str) -> float:
 
 def _read_json(path: Path) -> Any:
     try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ValueError(f"{path} is larger than {MAX_FILE_BYTES // (1024 * 1024)} MiB")
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
@@ -89,6 +92,8 @@ def _read_json(path: Path) -> Any:
         return json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path} is not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
+    except RecursionError:
+        raise ValueError(f"{path} is nested too deeply") from None
     except ValueError as exc:
         raise ValueError(f"{path} {exc}") from None
 

@@ -752,6 +752,8 @@ class AppLoop:
                 self._scene.set_target_count(self._targets)
                 self._panel.show_targets(len(self._targets))
                 self._panel.remember_poses(self._start, self._targets)
+            if "gizmo_poses" in dirty:
+                self._sync_target_gizmos()
             if "reset" in dirty:
                 self._scene.trail.reset(self._start)
             if "panel" in dirty:
@@ -963,11 +965,25 @@ class AppLoop:
         if not 0 <= r.index < len(self._targets) or self._targets[r.index] == r.pose:
             return False
         self._targets[r.index] = r.pose
+        # The gizmo may be a re-added one that never saw this pose (remove + add + stale drag).
+        dirty.add("gizmo_poses")
         self._stepper.set_targets(self._targets)
         if not self._live_started:
             self._reset_run()
             dirty.update({"reset", "robot"})
         return True
+
+    def _sync_target_gizmos(self) -> None:
+        """Move any target gizmo that does not show its target's pose."""
+        for i, t in enumerate(self._targets[: len(self._scene.target_gizmos)]):
+            g = self._scene.target_gizmos[i]
+            pos, q = np.asarray(g.position, dtype=float), np.asarray(g.wxyz, dtype=float)
+            if pos.shape == (3,) and q.shape == (4,):
+                yaw = 2.0 * math.atan2(q[3], q[0])
+                if abs(pos[0] - t[0]) < 1e-9 and abs(pos[1] - t[1]) < 1e-9 and \
+                        abs(math.remainder(yaw - t[2], 2 * math.pi)) < 1e-9:
+                    continue
+            self._scene.place_gizmo(("target", i), t)
 
     def _targets_changed(self, dirty: set[str]) -> None:
         self._stepper.set_targets(self._targets)

@@ -242,7 +242,9 @@ def test_gui_handles_exist_with_the_right_ranges(app: AppHandle) -> None:
         spec = PARAM_SPECS[key]
         assert (handle.min, handle.max, handle.step) == (spec.lo, spec.hi, spec.step), key
     assert (p.params["N"].min, p.params["N"].max, p.params["N"].step) == (1, 20, 1)
-    assert isinstance(p.params["N"].value, int)
+    # Integer-valued but float-typed: viser casts a client value to the handle type before any
+    # callback, and an int of 1e300 would break the broadcast to every other tab.
+    assert float(p.params["N"].value).is_integer() and p.params["N"].value == 4
     assert p.params["Q1"].value == 7.0 and p.params["R0"].value == 0.1 and p.params["T"].value == 0.1
     assert tuple(p.solver.options) == ("exact", "qp", "constant")
     assert tuple(p.mode.options) == ("continuous", "zoh")
