@@ -9,7 +9,7 @@ readout) are exercised.
 
 Timeouts: a solve is *not* interrupted (no threads, no signals in the control path).
 ``PolarMPC(..., solve_timeout=s)`` checks the wall time after the solve returns; a late
-result is discarded and the step falls back like any other failure (docs/guarantees.md).
+result is discarded and the step falls back like any other failure (README, "Guarantees").
 """
 
 from __future__ import annotations
