@@ -484,6 +484,7 @@ class Snapshot:
 _MAX_EXPORT_ROWS = 200_000  # live samples kept for the trajectory export
 _FRAME_BUDGET = 0.6  # share of a frame the live stepping may use before it lets time lag
 _SLOW_RATE = 10.0  # Hz of plot, trail and readout updates while playing
+_SETTLE_S = 0.3  # quiet time after slider steps before the panel is re-synced from the loop
 
 
 class AppLoop:
@@ -528,6 +529,7 @@ class AppLoop:
         self._submitted = 0
         self._results: list[PreviewResult] = []
         self._wake = threading.Event()
+        self._settle_at: float | None = None
         self._stop = threading.Event()
         # Owned by the loop thread from start() on.
         self._config = config
@@ -704,6 +706,13 @@ class AppLoop:
             if self._apply(r, dirty):
                 preview_t = r.t  # the newest change the preview must reflect
             self._applied += 1
+            if isinstance(r, SetParam):
+                self._settle_at = now + _SETTLE_S
+        if self._settle_at is not None and now >= self._settle_at:
+            # Accepted slider steps are not written back (that would fight a drag), but tabs
+            # may race: re-show the loop's configuration once the sliders have been quiet.
+            self._settle_at = None
+            dirty.add("panel")
         if preview_t is not None:
             self._request_preview(preview_t)
             # The race and the many-starts view follow every change of tuning or poses.
