@@ -20,7 +20,6 @@ import dataclasses
 import importlib.util
 import logging
 import math
-import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -30,6 +29,7 @@ import viser
 
 from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics
 
+from ._worker import LatestJobWorker
 from .geometry import Pose, path_segments, yaw_to_wxyz
 from .presets import SolverName
 from .sim import StepRecord, Stepper, build_controller, n_samples, records_to_trajectory
@@ -105,7 +105,7 @@ def _at_rest(prev: StepRecord, rec: StepRecord, last: int) -> bool:
             and rec.pose == prev.pose == rec.next_pose and rec.cmd.case == prev.cmd.case)
 
 
-class BatchWorker:
+class BatchWorker(LatestJobWorker[BatchJob]):
     """Computes batches of runs in a daemon thread; the newest job wins.
 
     Args:
@@ -115,48 +115,7 @@ class BatchWorker:
 
     def __init__(self, deliver: Callable[[BatchResult], None], name: str = "polarmpc-batch") -> None:
         self._deliver = deliver
-        self._cond = threading.Condition()
-        self._job: BatchJob | None = None
-        self._latest = -1
-        self._stopped = False
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def submit(self, job: BatchJob) -> None:
-        """Replace any pending job; a running older one stops at its next sample."""
-        with self._cond:
-            self._job = job
-            self._latest = job.generation
-            self._cond.notify()
-
-    def cancel(self, generation: int) -> None:
-        """Abandon everything up to ``generation`` (the loop stopped the view)."""
-        with self._cond:
-            self._job = None
-            self._latest = generation
-
-    def stop(self) -> None:
-        with self._cond:
-            self._stopped = True
-            self._latest = -2
-            self._cond.notify()
-        self._thread.join(timeout=5.0)
-
-    def _stale(self, generation: int) -> bool:
-        return self._latest != generation
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while self._job is None and not self._stopped:
-                    self._cond.wait()
-                if self._stopped:
-                    return
-                job, self._job = self._job, None
-            try:
-                self._compute(job)
-            except Exception:  # noqa: BLE001 - never kill the worker
-                _log.exception("batch failed")
+        super().__init__(name)
 
     def _compute(self, job: BatchJob) -> None:
         t0 = time.perf_counter()

@@ -42,6 +42,7 @@ import viser
 from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics, lower_bound, wrap_angle
 from polarmpc_core.metrics import CONV_RHO, CONV_THETA
 
+from ._worker import LatestJobWorker
 from .export import config_json, export_filename, live_trajectory, trajectory_csv, trajectory_json
 from .geometry import Pose, lerp_pose
 from .map_overlay import DURATION_SPEC, EXTENT_SPEC, HEADING_DEG_SPEC, MAP_SOLVERS, RESOLUTION_SPEC, MapJob, \
@@ -306,7 +307,7 @@ class PreviewResult:
     error: str | None = None
 
 
-class PreviewWorker:
+class PreviewWorker(LatestJobWorker[PreviewJob]):
     """Computes previews in a daemon thread; the latest job wins.
 
     Args:
@@ -317,45 +318,11 @@ class PreviewWorker:
     def __init__(self, deliver: Callable[[PreviewResult], None], *, partial_every: float = 0.05) -> None:
         self._deliver = deliver
         self._partial_every = partial_every
-        self._cond = threading.Condition()
-        self._job: PreviewJob | None = None
-        self._latest = -1
-        self._stopped = False
-        self._thread = threading.Thread(target=self._run, name="polarmpc-preview", daemon=True)
-        self._thread.start()
+        super().__init__("polarmpc-preview")
 
-    def submit(self, job: PreviewJob) -> None:
-        """Replace any pending job; a running older one stops at its next sample."""
-        with self._cond:
-            self._job = job
-            self._latest = job.generation
-            self._cond.notify()
-
-    def stop(self) -> None:
-        """End the thread."""
-        with self._cond:
-            self._stopped = True
-            self._latest = -2
-            self._cond.notify()
-        self._thread.join(timeout=5.0)
-
-    def _stale(self, generation: int) -> bool:
-        return self._latest != generation  # a plain read: the GIL makes it atomic
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while self._job is None and not self._stopped:
-                    self._cond.wait()
-                if self._stopped:
-                    return
-                job, self._job = self._job, None
-            try:
-                self._compute(job)
-            except Exception as exc:  # noqa: BLE001 - report, never kill the worker
-                _log.exception("preview failed")
-                self._deliver(PreviewResult(job.generation, np.array([job.start]), False, None, None, 0.0,
-                                            job.t_request, f"{type(exc).__name__}: {exc}"))
+    def _failed(self, job: PreviewJob, exc: Exception) -> None:
+        self._deliver(PreviewResult(job.generation, np.array([job.start]), False, None, None, 0.0,
+                                    job.t_request, f"{type(exc).__name__}: {exc}"))
 
     def _compute(self, job: PreviewJob) -> None:
         t0 = _now()
