@@ -16,18 +16,16 @@ and hands the bytes to ``client.send_file_download``. The formats are the core's
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics
 
-from .sim import StepRecord, records_to_trajectory
 
-__all__ = ["trajectory_csv", "trajectory_json", "config_json", "live_trajectory", "export_filename"]
+__all__ = ["trajectory_csv", "trajectory_json", "config_json", "export_filename"]
 
 
 def _finite(obj: Any) -> Any:
@@ -60,14 +58,6 @@ def config_json(config: MPCConfig, solver: str, name: str = "exported") -> bytes
     """The configuration in preset form (``{"name", "solver", "config"}``), strict JSON bytes."""
     doc = {"name": name, "solver": solver, "config": config.to_dict()}
     return (json.dumps(_finite(doc), allow_nan=False, indent=1) + "\n").encode("utf-8")
-
-
-def live_trajectory(records: Sequence[StepRecord], start: Sequence[float], targets: Sequence[Sequence[float]],
-                    controller: Any) -> Trajectory:
-    """A Trajectory of the live run's records (times taken from the records: T may have
-    changed during the run)."""
-    traj = records_to_trajectory(records, start, targets, controller)
-    return dataclasses.replace(traj, t=np.array([r.t for r in records], dtype=float))
 
 
 def export_filename(kind: str, solver: str, source: str) -> str:

@@ -79,6 +79,18 @@ _LABELS: dict[str, tuple[str, str]] = {
 }
 
 
+def _resend(handle: Any) -> None:
+    """Send a control's current server-side value to every tab again.
+
+    viser's public setter sends only when the value changes, so this queues the message
+    that setter would send (viser 1.1's private message path; see ``show_config``).
+    """
+    from viser._messages import GuiUpdateMessage
+
+    impl = handle._impl  # noqa: SLF001
+    impl.gui_api._websock_interface.queue_message(GuiUpdateMessage(impl.uuid, {"value": impl.value}))  # noqa: SLF001
+
+
 def _config_values(config: MPCConfig) -> dict[str, float | int]:
     return {
         "Q0": float(config.Q[0, 0]), "Q1": float(config.Q[1, 1]), "Q2": float(config.Q[2, 2]),
@@ -497,17 +509,37 @@ class ControlPanel:
         """Name of the preset equal to ``config`` and ``solver``, else ``"custom"``."""
         return self._preset_name(config, solver)
 
-    def show_config(self, config: MPCConfig, solver: SolverName) -> None:
-        """Make every control show ``config`` and ``solver`` (the loop's valid state)."""
+    def differs(self, config: MPCConfig, solver: SolverName) -> bool:
+        """True when a control's server-side value is not the one ``config`` and ``solver`` give."""
+        with self._lock:
+            return (any(self.params[k].value != v for k, v in _config_values(config).items())
+                    or self.solver.value != solver or self.mode.value != config.mode)
+
+    def show_config(self, config: MPCConfig, solver: SolverName, *, rebroadcast: bool = False) -> None:
+        """Make every control show ``config`` and ``solver`` (the loop's valid state).
+
+        Args:
+            config: The loop's configuration.
+            solver: The loop's solver.
+            rebroadcast: Also re-send the values that did not change on the server. viser
+                relays a tab's value to the other tabs on its event-loop thread; when a
+                write-back from this thread (a clamp, this re-sync) lands between its
+                store and its relay, the other tabs keep the relayed value while the server
+                holds ours, and no later comparison on the server can see that.
+        """
         with self._lock, self._syncing():
             for key, value in _config_values(config).items():
                 handle = self.params[key]
                 if handle.value != value:
                     handle.value = value
+                elif rebroadcast:
+                    _resend(handle)
                 self._last[key] = value
             for what, handle, value in (("solver", self.solver, solver), ("mode", self.mode, config.mode)):
                 if handle.value != value:
                     handle.value = value
+                elif rebroadcast:
+                    _resend(handle)
                 self._last[what] = value
         self.show_preset(config, solver)
 

@@ -9,7 +9,6 @@ so a long run never grows the messages sent to the browsers.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -68,40 +67,44 @@ class PlotSeries:
 
 
 class LiveBuffer:
-    """Bounded ring buffers of the live run's samples.
+    """A bounded ring buffer of the live run's samples.
+
+    One ``(maxlen, 10)`` float64 array allocated up front (480 kB by default): appending
+    never allocates, so the buffer's memory does not grow while a run fills it.
 
     Args:
-        maxlen: Samples kept (older ones are dropped).
+        maxlen: Samples kept (older ones are dropped), >= 1.
     """
 
     def __init__(self, maxlen: int = 6000) -> None:
-        self.maxlen = maxlen
-        self._cols: dict[str, deque[float]] = {c: deque(maxlen=maxlen) for c in _COLUMNS}
+        if maxlen < 1:
+            raise ValueError(f"maxlen must be >= 1, got {maxlen}")
+        self.maxlen = int(maxlen)
+        self._data = np.zeros((self.maxlen, len(_COLUMNS)))
+        self._n = 0  # samples appended since the last clear
 
     def __len__(self) -> int:
-        return len(self._cols["t"])
+        return min(self._n, self.maxlen)
 
     def clear(self) -> None:
         """Forget every sample."""
-        for d in self._cols.values():
-            d.clear()
+        self._n = 0
 
     def append(self, rec: StepRecord) -> None:
         """Add one control step."""
-        c = self._cols
-        k = rec.cmd.gains
-        for name, value in (
-            ("t", rec.t), ("rho", rec.rho), ("alpha", rec.alpha), ("beta", rec.beta),
-            ("v", rec.cmd.v), ("w", rec.cmd.w), ("k_rho", k[0]), ("k_alpha", k[1]), ("k_beta", k[2]),
-            ("solve_ms", 1e3 * rec.cmd.solve_time),
-        ):
-            c[name].append(float(value))
+        c, k = rec.cmd, rec.cmd.gains
+        self._data[self._n % self.maxlen] = (rec.t, rec.rho, rec.alpha, rec.beta, c.v, c.w, k[0], k[1], k[2],
+                                              1e3 * c.solve_time)
+        self._n += 1
 
     def series(self) -> PlotSeries:
-        """The buffered samples as arrays."""
-        if len(self) == 0:
+        """The buffered samples as arrays, oldest first."""
+        n = len(self)
+        if n == 0:
             return PlotSeries.empty()
-        return PlotSeries(*(np.fromiter(self._cols[c], float, len(self)) for c in _COLUMNS), source="live")
+        start = self._n % self.maxlen if self._n > self.maxlen else 0
+        rows = np.roll(self._data, -start, axis=0) if start else self._data[:n]
+        return PlotSeries(*np.ascontiguousarray(rows.T), source="live")
 
 
 def decimate(series: PlotSeries, max_points: int) -> PlotSeries:

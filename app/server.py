@@ -25,6 +25,7 @@ import viser
 from polarmpc_core import MPCConfig
 from polarmpc_core.scenarios import MAX_FILE_BYTES
 
+from ._memory import fix_mmap_threshold
 from .geometry import Pose
 from .panel import ControlPanel
 from .plots import LivePlots
@@ -192,6 +193,7 @@ def start(
     if not is_loopback(host):
         say(f"WARNING: polarmpc app is listening on {host} (not loopback). It has no authentication: "
             f"anyone who can reach this machine on that port can view and control it.")
+    fix_mmap_threshold()  # tabs connecting all day must not creep the heap (see app._memory)
     chosen = find_free_port(host, port)
     if chosen != port:
         say(f"polarmpc app: port {port} is busy; using port {chosen} instead.")

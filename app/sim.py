@@ -26,7 +26,8 @@ from polarmpc_core.simulate import advance_interval as _advance  # the core's in
 from .geometry import Pose, polar_to_pose
 from .presets import SolverName
 
-__all__ = ["GhostKind", "StepRecord", "Stepper", "build_controller", "predict_poses", "records_to_trajectory", "n_samples"]
+__all__ = ["GhostKind", "StepRecord", "Stepper", "TrajectoryLog", "build_controller", "predict_poses",
+           "records_to_trajectory", "n_samples"]
 
 GhostKind = Literal["rollout", "model"]
 _NO_NOISE = (0.0, 0.0, 0.0)
@@ -167,6 +168,102 @@ def records_to_trajectory(records: Sequence[StepRecord], start: Sequence[float],
         config=cfg.to_dict(),
         mode_sim=cfg.mode,
     )
+
+
+_LOG_COLUMNS = ("t", "x", "y", "theta", "v", "w", "rho", "alpha", "beta", "theta_p", "k_rho", "k_alpha", "k_beta",
+                "case", "target_index", "solve_time", "fallback", "mode", "status")
+_COL = {name: i for i, name in enumerate(_LOG_COLUMNS)}
+_MAX_LABELS = 64  # distinct mode/status strings kept verbatim; further ones keep their prefix
+
+
+class TrajectoryLog:
+    """The live run's samples for the export, packed into float64 blocks.
+
+    A :class:`StepRecord` with its command and polar error costs about 700 bytes of Python
+    objects; a row here costs ``8 * 19`` bytes, allocated in blocks of ``block`` rows. The
+    log keeps the first ``max_rows`` samples of a run and then stops (``truncated`` says
+    so), so a tab left playing for hours cannot grow the server without bound.
+
+    Args:
+        max_rows: Rows kept (>= 1).
+        block: Rows per allocated block (>= 1).
+    """
+
+    def __init__(self, max_rows: int = 100_000, block: int = 4096) -> None:
+        if max_rows < 1 or block < 1:
+            raise ValueError(f"max_rows and block must be >= 1, got {max_rows} and {block}")
+        self.max_rows, self._block = int(max_rows), int(block)
+        self._blocks: list[np.ndarray] = []
+        self._n = 0
+        self.truncated = False
+        self._labels: dict[str, int] = {}
+
+    def __len__(self) -> int:
+        return self._n
+
+    def clear(self) -> None:
+        """Forget every row (a new run)."""
+        self._blocks.clear()
+        self._n = 0
+        self.truncated = False
+        self._labels.clear()
+
+    def _label(self, text: str) -> int:
+        code = self._labels.get(text)
+        if code is None:
+            if len(self._labels) >= _MAX_LABELS:  # e.g. fallback reasons with varying text
+                text = text.split(":", 1)[0]
+                code = self._labels.get(text)
+                if code is not None:
+                    return code
+            code = self._labels[text] = len(self._labels)
+        return code
+
+    def append(self, rec: StepRecord) -> bool:
+        """Add one sample; False (and ``truncated``) once ``max_rows`` are held."""
+        if self._n >= self.max_rows:
+            self.truncated = True
+            return False
+        i = self._n % self._block
+        if i == 0:
+            self._blocks.append(np.empty((self._block, len(_LOG_COLUMNS))))
+        c = rec.cmd
+        g = np.asarray(c.gains, dtype=float).reshape(3)
+        self._blocks[-1][i] = (rec.t, *rec.pose, c.v, c.w, rec.rho, rec.alpha, rec.beta, rec.theta_p, *g, c.case,
+                               rec.target_index, c.solve_time, c.fallback, self._label(str(c.mode)),
+                               self._label(str(c.status)))
+        self._n += 1
+        return True
+
+    def table(self) -> np.ndarray:
+        """The rows, shape ``(len(self), 19)``, columns as in ``_LOG_COLUMNS``."""
+        if not self._n:
+            return np.empty((0, len(_LOG_COLUMNS)))
+        return np.concatenate(self._blocks)[: self._n]
+
+    def to_trajectory(self, start: Sequence[float], targets: Sequence[Sequence[float]],
+                      controller: Controller) -> Trajectory:
+        """A :class:`polarmpc_core.Trajectory` as :func:`records_to_trajectory` builds from the
+        same records, with times taken from the records (T may change during a live run)."""
+        a = self.table()
+        names = np.array(list(self._labels) or [""], dtype=object)
+        cfg = controller.config
+
+        def col(name: str) -> np.ndarray:
+            return a[:, _COL[name]].copy()
+
+        def labels(name: str) -> np.ndarray:
+            return np.array(names[a[:, _COL[name]].astype(int)].tolist())
+
+        return Trajectory(
+            t=col("t"), poses=a[:, 1:4].copy(), inputs=a[:, 4:6].copy(), rho=col("rho"), alpha=col("alpha"),
+            beta=col("beta"), theta_p=col("theta_p"), gains=a[:, 10:13].copy(), case=col("case").astype(int),
+            mode=labels("mode"), target_index=col("target_index").astype(int), solve_time=col("solve_time"),
+            status=labels("status"), fallback=col("fallback").astype(bool),
+            targets=np.array(targets, dtype=float).reshape(-1, 3), start=np.array(as_pose(start, "start")),
+            T=cfg.T, controller=getattr(controller, "name", type(controller).__name__), config=cfg.to_dict(),
+            mode_sim=cfg.mode,
+        )
 
 
 def predict_poses(controller: Controller, rec: StepRecord, kind: GhostKind = "rollout") -> np.ndarray:

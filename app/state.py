@@ -43,7 +43,7 @@ from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics, lo
 from polarmpc_core.metrics import CONV_RHO, CONV_THETA
 
 from ._worker import LatestJobWorker
-from .export import config_json, export_filename, live_trajectory, trajectory_csv, trajectory_json
+from .export import config_json, export_filename, trajectory_csv, trajectory_json
 from .geometry import Pose, lerp_pose
 from .map_overlay import DURATION_SPEC, EXTENT_SPEC, HEADING_DEG_SPEC, MAP_SOLVERS, RESOLUTION_SPEC, MapJob, \
     MapOverlay, MapUpdate, MapWorker, legend_markdown, status_markdown
@@ -52,7 +52,7 @@ from .presets import SolverName
 from .race import RACE_CHOICES, RACE_COLORS, BatchJob, BatchResult, BatchWorker, RaceEntry, RaceScene, race_entries, \
     race_table, ring_starts
 from .record import record_trajectories
-from .sim import GhostKind, Stepper, StepRecord, build_controller, n_samples, predict_poses, records_to_trajectory
+from .sim import GhostKind, Stepper, StepRecord, TrajectoryLog, build_controller, n_samples, predict_poses, records_to_trajectory
 
 if TYPE_CHECKING:  # panel imports the request types from here
     from polarmpc_core.maps import ConvergenceMap
@@ -448,10 +448,11 @@ class Snapshot:
     map_solver: str = "constant"
 
 
-_MAX_EXPORT_ROWS = 200_000  # live samples kept for the trajectory export
+_MAX_EXPORT_ROWS = 100_000  # live samples kept for the trajectory export (2.8 h at T = 0.1 s)
 _FRAME_BUDGET = 0.6  # share of a frame the live stepping may use before it lets time lag
 _SLOW_RATE = 10.0  # Hz of plot, trail and readout updates while playing
 _SETTLE_S = 0.3  # quiet time after slider steps before the panel is re-synced from the loop
+_AUDIT_S = 1.0  # period of the check that the controls still show the loop's configuration
 
 
 class AppLoop:
@@ -497,6 +498,7 @@ class AppLoop:
         self._results: list[PreviewResult] = []
         self._wake = threading.Event()
         self._settle_at: float | None = None
+        self._last_audit = 0.0
         self._stop = threading.Event()
         # Owned by the loop thread from start() on.
         self._config = config
@@ -514,6 +516,7 @@ class AppLoop:
         self._fallback_noted: str | None = None
         self._plots_dirty = True
         self._buffer = LiveBuffer()
+        self._records = TrajectoryLog(_MAX_EXPORT_ROWS)
         self._frames = 0
         self._applied = 0
         self._loop_hz = 0.0
@@ -677,9 +680,17 @@ class AppLoop:
                 self._settle_at = now + _SETTLE_S
         if self._settle_at is not None and now >= self._settle_at:
             # Accepted slider steps are not written back (that would fight a drag), but tabs
-            # may race: re-show the loop's configuration once the sliders have been quiet.
+            # may race: re-show the loop's configuration once the sliders have been quiet,
+            # and re-send it, as a tab may hold a value the server no longer has (below).
             self._settle_at = None
-            dirty.add("panel")
+            self._last_audit = now
+            dirty.update(("panel", "rebroadcast"))
+        elif self._settle_at is None and now - self._last_audit >= _AUDIT_S:
+            # A tab that sends a value and disconnects at once: viser stores and relays it
+            # but runs no callback (its client is gone), so no request ever arrives.
+            self._last_audit = now
+            if self._panel.differs(self._config, self._solver):
+                dirty.update(("panel", "rebroadcast"))
         if preview_t is not None:
             self._request_preview(preview_t)
             # The race and the many-starts view follow every change of tuning or poses.
@@ -733,7 +744,7 @@ class AppLoop:
             if "reset" in dirty:
                 self._scene.trail.reset(self._start)
             if "panel" in dirty:
-                self._panel.show_config(self._config, self._solver)
+                self._panel.show_config(self._config, self._solver, rebroadcast="rebroadcast" in dirty)
             elif "preset" in dirty:
                 self._panel.show_preset(self._config, self._solver)
             if "run" in dirty:
@@ -1114,7 +1125,8 @@ class AppLoop:
         self._run_start = self._start
         self._prev_rec: StepRecord | None = None
         self._rec = self._stepper.step()  # row 0: the command at the start pose
-        self._records: list[StepRecord] = [self._rec]
+        self._records.clear()
+        self._records.append(self._rec)
         self._buffer.append(self._rec)
         self._sim_time = 0.0
         self._ghosts = predict_poses(self._stepper.controller, self._rec, self._ghost_kind)
@@ -1126,8 +1138,7 @@ class AppLoop:
         self._sim_time = self._rec.t + self._rec.T
         self._prev_rec = self._rec
         self._rec = self._stepper.step()
-        if len(self._records) < _MAX_EXPORT_ROWS:
-            self._records.append(self._rec)
+        self._records.append(self._rec)
         self._buffer.append(self._rec)
         self._plots_dirty = True
         self._scene.trail.append(self._rec.pose)
@@ -1244,7 +1255,7 @@ class AppLoop:
         Loop thread only (tests call it after the loop has settled).
         """
         if self._live_started and len(self._records) > 1:
-            return live_trajectory(self._records, self._run_start, self._targets, self._stepper.controller), "live"
+            return self._records.to_trajectory(self._run_start, self._targets, self._stepper.controller), "live"
         return self._preview_traj, "preview"
 
     def _export(self, r: Export) -> None:
@@ -1257,6 +1268,9 @@ class AppLoop:
         if traj is None:
             self._notify(r.origin, "Nothing to export yet", "The preview is still being computed.", "yellow")
             return
+        if source == "live" and self._records.truncated:
+            self._notify(r.origin, "Export truncated",
+                         f"The export holds the first {self._records.max_rows} samples of this run.", "yellow")
         if r.kind == "csv":
             self._send_file(r.origin, export_filename("csv", self._solver, source), trajectory_csv(traj))
         elif r.kind == "json":

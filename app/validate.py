@@ -95,8 +95,9 @@ def planar_pose(position: Any, wxyz: Any, limit: float = POSE_LIMIT) -> tuple[Po
         Rejected: Wrong shapes, non-finite numbers or a zero quaternion.
     """
     try:
-        p = np.asarray(position, dtype=float).reshape(-1)
-        q = np.asarray(wxyz, dtype=float).reshape(-1)
+        # Copies: viser hands out the gizmo's live arrays, which other threads write in place.
+        p = np.array(position, dtype=float).reshape(-1)
+        q = np.array(wxyz, dtype=float).reshape(-1)
     except (TypeError, ValueError):
         raise Rejected(f"gizmo pose must be numbers, got {position!r}, {wxyz!r}") from None
     if p.shape != (3,) or q.shape != (4,):
@@ -106,10 +107,11 @@ def planar_pose(position: Any, wxyz: Any, limit: float = POSE_LIMIT) -> tuple[Po
     # Scale by the largest component first: the norm of (1e300, ...) overflows to inf and
     # q / inf would silently become the zero quaternion.
     big = float(np.max(np.abs(q)))
-    if big == 0.0 or float(np.linalg.norm(q / big)) * big < 1e-9:
+    u = q / big if big > 0.0 else q
+    n = float(np.linalg.norm(u))
+    if not (n * big >= 1e-9):  # also catches big == 0 (n == 0)
         raise Rejected("gizmo orientation is a zero quaternion")
-    q = q / big
-    q = q / float(np.linalg.norm(q))
+    q = u / n
     x = min(limit, max(-limit, float(p[0])))
     y = min(limit, max(-limit, float(p[1])))
     yaw = wxyz_to_yaw(q)

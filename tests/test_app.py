@@ -34,7 +34,7 @@ from app.geometry import lerp_pose, polar_to_pose, wxyz_to_yaw, yaw_to_wxyz
 from app.plots import LiveBuffer, PlotSeries, decimate
 from app.presets import PARAM_SPECS, PRESET_DIR, check_representable, load_config_file, load_preset, load_presets
 from app.server import AppHandle, find_free_port, is_loopback, main, start
-from app.sim import Stepper, predict_poses, records_to_trajectory
+from app.sim import Stepper, TrajectoryLog, predict_poses, records_to_trajectory
 from app.state import (
     DEFAULT_START,
     DEFAULT_TARGETS,
@@ -535,6 +535,36 @@ def test_stepper_reproduces_simulate_exactly(solver: str, mode: str, targets) ->
         assert np.array_equal(getattr(mine, name), getattr(traj, name)), name
 
 
+def test_trajectory_log_equals_the_records_and_stops_at_its_cap() -> None:
+    cfg = MPCConfig()
+    ctrl = make_controller("exact", cfg)
+    stepper = Stepper(ctrl, DEFAULT_START, DEFAULT_TARGETS)
+    recs = [stepper.step() for _ in range(300)]
+    log = TrajectoryLog(max_rows=250, block=64)
+    assert all(log.append(r) for r in recs[:250])
+    assert not log.truncated and not log.append(recs[250]) and log.truncated and len(log) == 250
+    mine, ref = log.to_trajectory(DEFAULT_START, DEFAULT_TARGETS, ctrl), records_to_trajectory(recs[:250], DEFAULT_START, DEFAULT_TARGETS, ctrl)
+    assert set(mine.mode) >= {"mpc"}
+    for name in ("t", "poses", "inputs", "rho", "alpha", "beta", "theta_p", "gains", "case", "mode",
+                 "target_index", "solve_time", "status", "fallback", "targets", "start"):
+        assert np.array_equal(getattr(mine, name), getattr(ref, name)), name
+    log.clear()
+    assert len(log) == 0 and not log.truncated and len(log.to_trajectory(DEFAULT_START, DEFAULT_TARGETS, ctrl).t) == 0
+
+
+def test_trajectory_log_keeps_a_bounded_label_table() -> None:
+    import dataclasses
+
+    ctrl = make_controller("constant", MPCConfig())
+    rec = Stepper(ctrl, DEFAULT_START, DEFAULT_TARGETS).step()
+    log = TrajectoryLog(max_rows=1000)
+    for i in range(500):  # fallback reasons with varying text
+        log.append(dataclasses.replace(rec, cmd=dataclasses.replace(rec.cmd, status=f"fallback: timeout after {i} ms")))
+    statuses = log.to_trajectory(DEFAULT_START, DEFAULT_TARGETS, ctrl).status
+    assert len(log._labels) <= 65  # noqa: SLF001
+    assert statuses[0] == "fallback: timeout after 0 ms" and statuses[-1] == "fallback" and len(statuses) == 500
+
+
 def test_horizon_prediction_kinds() -> None:
     ctrl = make_controller("exact", MPCConfig())
     stepper = Stepper(ctrl, DEFAULT_START, DEFAULT_TARGETS)
@@ -647,11 +677,20 @@ def test_plot_buffers_are_bounded() -> None:
     ctrl = make_controller("constant", MPCConfig())
     stepper = Stepper(ctrl, DEFAULT_START, DEFAULT_TARGETS)
     buf = LiveBuffer(maxlen=50)
-    for _ in range(120):
-        buf.append(stepper.step())
+    recs = [stepper.step() for _ in range(120)]
+    for i, r in enumerate(recs):
+        buf.append(r)
+        if i == 29:  # not yet full
+            part = buf.series()
+            assert np.array_equal(part.t, [q.t for q in recs[:30]])
     s = buf.series()
     assert len(buf) == 50 and s.t.shape == (50,) and s.source == "live"
     assert s.t[-1] == pytest.approx(11.9)
+    last = recs[-50:]  # the newest 50, oldest first
+    assert np.array_equal(s.t, [r.t for r in last]) and np.array_equal(s.rho, [r.rho for r in last])
+    assert np.array_equal(s.k_beta, [r.cmd.gains[2] for r in last]) and np.array_equal(s.w, [r.cmd.w for r in last])
+    buf.clear()
+    assert len(buf) == 0 and buf.series().source == "empty"
     d = decimate(s, 10)
     assert d.t.shape[0] <= 11 and d.t[-1] == s.t[-1]
     assert PlotSeries.empty().t.shape == (2,)

@@ -3,8 +3,10 @@
 The app plays while programmatic clients (:class:`app._testing.FakeClient`, which speaks
 viser's websocket protocol like a browser tab) send random, out-of-range and non-finite
 slider, number, dropdown and gizmo updates, and connect and disconnect mid-drag; headless
-Chromium pages (when ``/usr/bin/chromium`` and Playwright are present) load the app,
-press slider keys, drag the target gizmo and reload mid-drag.
+Chromium pages (when ``/usr/bin/chromium`` and Playwright are present) load the app, send
+the same kind of hostile updates through their own viser client (``_PAGE_FUZZER``), press
+slider keys, drag the target gizmo and reload mid-drag. Senders and pages run in their own
+processes, at a lower CPU priority than the server (``_lower_priority``).
 
 Pass criteria:
 
@@ -13,14 +15,15 @@ Pass criteria:
   and a traceback on stderr; threads report through ``threading.excepthook`` -- all
   three are captured and must stay empty;
 * the animation loop keeps >= 25 Hz while playing (rendered frames / wall time, from the
-  loop's own frame counter). The app runs the constant-gain solver so that the exact
+  loop's own frame counter): on average, in every 1-s window, and as the median gap
+  between frames. The app runs the constant-gain solver so that the exact
   solver's CPU cost (ms per step, on 2 shared cores) does not dominate the figure;
 * the configuration is always valid (sampled every 20 ms: an ``MPCConfig`` that
   round-trips and that the panel can show);
 * afterwards every connected client's view of the tuning controls equals the server's
   values and the loop's configuration, and a freshly connected client sees the same;
 * server RSS (``/proc/self/status`` VmRSS; the server runs in this process, the
-  programmatic clients keep no message history) grows by <= 20 MB.
+  observers keep no message history) grows by <= 20 MB.
 
 Short version (normal suite): ``POLARMPC_LOAD_SECONDS`` unset -> 8 s, 2 programmatic
 clients, 1 Chromium page. Full version: ``POLARMPC_LOAD_SECONDS=60`` -> 4 Chromium
@@ -130,7 +133,13 @@ class _ErrorHandler(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         exc = record.exc_info[1] if record.exc_info else None
-        why = f" ({type(exc).__name__}: {exc})" if exc is not None else ""
+        why = ""
+        if exc is not None:  # with where it was raised: an intermittent failure must say
+            import traceback
+
+            frames = traceback.extract_tb(exc.__traceback__)[-4:]
+            where = " <- ".join(f"{Path(f.filename).name}:{f.lineno} {f.name}" for f in reversed(frames))
+            why = f" ({type(exc).__name__}: {exc} at {where})"
         self.sink.append(f"{record.name}: {record.getMessage()}{why}")
 
 
@@ -172,6 +181,7 @@ def _ui_spec(app: AppHandle) -> dict[str, Any]:
         "speed": p.speed._impl.uuid,  # noqa: SLF001
         "choices": [h._impl.uuid for h in (p.solver, p.mode, p.ghosts, p.preset)],  # noqa: SLF001
         "buttons": [h._impl.uuid for h in (p.add_target, p.remove_target)],  # noqa: SLF001
+        "gizmos": ["/start"] + [target_node_name(i) for i in range(4)],
     }
 
 
@@ -222,6 +232,16 @@ def _sender_loop(port: int, spec: dict[str, Any], seed: int, seconds: float) -> 
     return counts
 
 
+def _lower_priority() -> None:
+    """Run a load generator at a lower CPU priority than the server under test.
+
+    Here the senders, Chromium and the server share two cores; in use, browsers run on
+    other cores or machines. Without this the loop-rate figure measures the scheduler's
+    fairness towards a dozen busy processes rather than the server.
+    """
+    os.nice(10)
+
+
 class Sender:
     """A sender in its own process (like a browser tab: it does not share the server's GIL)."""
 
@@ -232,7 +252,7 @@ class Sender:
         self.proc = subprocess.Popen(
             [sys.executable, __file__, "--sender", str(app.port), str(seed), str(seconds), json.dumps(_ui_spec(app))],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parent.parent,
-            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)},
+            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}, preexec_fn=_lower_priority,
         )
         self.updates = self.connects = self.mid_drag_disconnects = 0
         self.error: str | None = None
@@ -253,69 +273,205 @@ class Sender:
             self.error = f"sender failed (status {self.proc.returncode}): {err[-2000:]}"
 
 
-class Pages(threading.Thread):
-    """Headless Chromium pages: load, press slider keys, drag the gizmo, reload mid-drag."""
+#: Runs inside each Chromium page (installed on every load): random hostile updates sent
+#: through the page's own viser client (``__viserMutable.sendMessage``), so they take the
+#: browser's real encoding and websocket. The same mix as ``_sender_loop``; N gets huge
+#: finite values only, as there. ``rate`` updates per second per page; the count survives
+#: reloads in localStorage.
+_PAGE_FUZZER = """
+(() => {
+  const spec = %s;
+  const H = [NaN, Infinity, -Infinity, 1e300, -1e300, 0, -1, 1e-300, 9007199254740991];
+  const BAD = ["", "rm -rf /", "nope", "EXACT", "<script>", "\\u0000", "constant", "zoh", "custom"];
+  const pick = (a) => a[Math.floor(Math.random() * a.length)];
+  const rnd = (lo, hi) => lo + Math.random() * (hi - lo);
+  const val = (lo, hi) => {
+    const r = Math.random();
+    return r < 0.4 ? rnd(lo, hi) : r < 0.6 ? rnd(lo - 10 * (hi - lo), hi + 10 * (hi - lo)) : pick(H);
+  };
+  const keys = Object.keys(spec.params);
+  const yawq = (y) => [Math.cos(y / 2), 0, 0, Math.sin(y / 2)];
+  const one = (m) => {
+    const r = Math.random();
+    const gui = (uuid, value) => m.sendMessage({type: "GuiUpdateMessage", uuid: uuid, updates: {value: value}});
+    if (r < 0.5) {
+      const key = pick(keys);
+      const [uuid, lo, hi] = spec.params[key];
+      let v = val(lo, hi);
+      if (key === "N" && !(Number.isFinite(v) && Math.abs(v) < 9e18)) v = pick([9e18, -9e18, 1e18, -5]);
+      gui(uuid, v);
+    } else if (r < 0.6) {
+      gui(spec.speed, val(0.25, 10.0));
+    } else if (r < 0.7) {
+      gui(pick(spec.choices), pick(BAD));
+    } else if (r < 0.72) {
+      gui(pick(spec.buttons), true);
+    } else {
+      const name = pick(spec.gizmos);
+      const q = Math.random() < 0.8 ? yawq(rnd(-4, 4)) : [pick(H), pick(H), pick(H), pick(H)];
+      const drag = Math.random() < 0.5;
+      if (drag) m.sendMessage({type: "TransformControlsDragStartMessage", name: name, owner: ""});
+      m.sendMessage({type: "TransformControlsUpdateMessage", name: name, owner: "",
+                     wxyz: q, position: [val(-3, 3), val(-3, 3), pick([0, 0, 0.5, NaN])]});
+      if (drag) m.sendMessage({type: "TransformControlsDragEndMessage", name: name, owner: ""});
+    }
+  };
+  // A steady rate although rendering (software WebGL) starves the timers: each tick sends
+  // what is due since the last one, at most 10.
+  const rate = %d;
+  let last = performance.now();
+  const tick = () => {
+    const m = window.__viserMutable;
+    const now = performance.now();
+    if (!m || !m.sendMessage || !m.canvas) { last = now; return; }
+    const due = Math.min(10, Math.floor((now - last) * rate / 1000));
+    if (due < 1) return;
+    last = now;
+    for (let i = 0; i < due; i++) one(m);
+    localStorage.setItem("polarmpcFuzzSent", String(Number(localStorage.getItem("polarmpcFuzzSent") || 0) + due));
+  };
+  setInterval(tick, 10);
+})();
+"""
 
-    def __init__(self, app: AppHandle, n: int, stop: threading.Event) -> None:
-        super().__init__(name="load-chromium", daemon=True)
-        self.app, self.n, self.stop_event = app, n, stop
-        self.loaded = 0
-        self.actions = 0
-        self.reloads = 0
-        self.page_errors: list[str] = []
-        self.error: BaseException | None = None
-        self.ready = threading.Event()
 
-    def run(self) -> None:
-        try:
-            from playwright.sync_api import sync_playwright
+def _pages_loop(url: str, n: int, spec: dict[str, Any], stop: threading.Event, report: dict[str, Any],
+                ready: threading.Event, rate: int = 40) -> None:
+    """Headless Chromium pages: each sends hostile updates from its own viser client
+    (``_PAGE_FUZZER``) while this loop presses slider keys, drags the target gizmo and
+    reloads mid-drag."""
+    import json
+    from playwright.sync_api import sync_playwright
 
-            from app._browser import launch, project
+    from app._browser import CHROMIUM as BINARY, LAUNCH_ARGS, project
 
-            rng = random.Random(5)
-            with sync_playwright() as pw:
-                browser = launch(pw)
-                pages = []
-                for _ in range(self.n):
-                    pg = browser.new_page(viewport={"width": 800, "height": 600})
-                    pg.on("pageerror", lambda e: self.page_errors.append(str(e)[:200]))
-                    pg.goto(self.app.url)
-                    pages.append(pg)
-                for pg in pages:
-                    pg.wait_for_function("() => !!window.__viserMutable && !!window.__viserMutable.canvas",
-                                         timeout=60_000)
-                    self.loaded += 1
-                self.ready.set()
-                while not self.stop_event.is_set():
-                    pg = rng.choice(pages)
-                    r = rng.random()
-                    try:
-                        if r < 0.6:
-                            thumbs = pg.locator("[role=slider]")
-                            count = thumbs.count()
-                            if count:
-                                thumbs.nth(rng.randrange(count)).focus()
-                                for _ in range(rng.randint(1, 4)):
-                                    pg.keyboard.press(rng.choice(["ArrowRight", "ArrowLeft", "End", "Home"]))
+    rng = random.Random(5)
+    errors: list[str] = report.setdefault("page_errors", [])
+    with sync_playwright() as pw:
+        # Every page is a tab in the foreground: no timer throttling of the fuzzer.
+        browser = pw.chromium.launch(executable_path=BINARY, headless=True, args=LAUNCH_ARGS + [
+            "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+            "--disable-backgrounding-occluded-windows"])
+        pages = []
+        for _ in range(n):
+            pg = browser.new_page(viewport={"width": 480, "height": 360})
+            pg.on("pageerror", lambda e: errors.append(str(e)[:200]))
+            pg.add_init_script(_PAGE_FUZZER % (json.dumps(spec), rate))
+            pg.goto(url)
+            pages.append(pg)
+        for pg in pages:
+            pg.wait_for_function("() => !!window.__viserMutable && !!window.__viserMutable.canvas", timeout=60_000)
+            report["loaded"] += 1
+        ready.set()
+        while not stop.is_set():
+            pg = rng.choice(pages)
+            try:
+                if rng.random() < 0.6:
+                    thumbs = pg.locator("[role=slider]")
+                    count = thumbs.count()
+                    if count:
+                        thumbs.nth(rng.randrange(count)).focus()
+                        for _ in range(rng.randint(1, 4)):
+                            pg.keyboard.press(rng.choice(["ArrowRight", "ArrowLeft", "End", "Home"]))
+                else:
+                    tip = project(pg, "/target", (0.3, 0.0, 0.0))
+                    if tip is not None:
+                        pg.mouse.move(*tip)
+                        pg.mouse.down()
+                        pg.mouse.move(tip[0] + rng.uniform(-80, 80), tip[1] + rng.uniform(-80, 80))
+                        if rng.random() < 0.5:  # disconnect mid-drag
+                            pg.reload()
+                            report["reloads"] += 1
                         else:
-                            tip = project(pg, "/target", (0.3, 0.0, 0.0))
-                            if tip is not None:
-                                pg.mouse.move(*tip)
-                                pg.mouse.down()
-                                pg.mouse.move(tip[0] + rng.uniform(-80, 80), tip[1] + rng.uniform(-80, 80))
-                                if rng.random() < 0.5:  # disconnect mid-drag
-                                    pg.reload()
-                                    self.reloads += 1
-                                else:
-                                    pg.mouse.up()
-                        self.actions += 1
-                    except Exception:  # noqa: BLE001 - a page busy reloading; try another
-                        pass
-                    time.sleep(0.05)
-                browser.close()
+                            pg.mouse.up()
+                report["actions"] += 1
+            except Exception:  # noqa: BLE001 - a page busy reloading; try another
+                pass
+            time.sleep(0.05)
+        for pg in pages:
+            try:
+                report["fuzz_updates"] += int(pg.evaluate("() => Number(localStorage.getItem('polarmpcFuzzSent') || 0)"))
+            except Exception:  # noqa: BLE001 - a page still reloading: its count is lost
+                pass
+        browser.close()
+
+
+class Pages:
+    """The Chromium pages, driven from their own process (like the senders): Playwright's
+    client objects then do not count as server memory or compete for the server's GIL.
+
+    The process prints ``ready`` once every page has loaded the app, runs until a line
+    arrives on its stdin, then prints its counts as JSON.
+    """
+
+    def __init__(self, app: AppHandle, n: int) -> None:
+        import json
+        import subprocess
+
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, "--pages", app.url, str(n), json.dumps(_ui_spec(app))],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=Path(__file__).resolve().parent.parent,
+            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}, preexec_fn=_lower_priority,
+        )
+        self.loaded = self.actions = self.reloads = self.fuzz_updates = 0
+        self.page_errors: list[str] = []
+        self.error: str | None = None
+
+    def wait_ready(self, timeout: float) -> bool:
+        """True once the pages have loaded (False on timeout or a failed start)."""
+        box: list[str] = []
+        reader = threading.Thread(target=lambda: box.append(self.proc.stdout.readline()), daemon=True)  # type: ignore[union-attr]
+        reader.start()
+        reader.join(timeout)
+        if not box or box[0].strip() != "ready":
+            self.stop(timeout=10)
+            self.error = self.error or f"the Chromium pages did not load: {box[:1]}"
+            return False
+        return True
+
+    def stop(self, timeout: float) -> None:
+        """Stop the pages and collect their counts."""
+        import json
+
+        try:
+            out, err = self.proc.communicate("stop\n", timeout=timeout)
+        except Exception:  # noqa: BLE001
+            self.proc.kill()
+            out, err = self.proc.communicate()
+        try:
+            r = json.loads(out.strip().splitlines()[-1])
+            self.loaded, self.actions, self.reloads = r["loaded"], r["actions"], r["reloads"]
+            self.fuzz_updates = r["fuzz_updates"]
+            self.page_errors = r["page_errors"]
+            if r.get("error"):
+                self.error = r["error"]
+        except (ValueError, IndexError, KeyError):
+            self.error = self.error or f"pages failed (status {self.proc.returncode}): {err[-2000:]}"
+
+
+def _pages_main(url: str, n: int, spec: dict[str, Any]) -> None:
+    import json
+
+    report: dict[str, Any] = {"loaded": 0, "actions": 0, "reloads": 0, "fuzz_updates": 0, "page_errors": [],
+                              "error": None}
+    stop, ready = threading.Event(), threading.Event()
+
+    def drive() -> None:
+        try:
+            _pages_loop(url, n, spec, stop, report, ready)
         except BaseException as exc:  # noqa: BLE001
-            self.error = exc
-            self.ready.set()
+            report["error"] = f"{type(exc).__name__}: {exc}"[:2000]
+            ready.set()
+
+    t = threading.Thread(target=drive, daemon=True)
+    t.start()
+    ready.wait(180)
+    print("ready" if report["error"] is None else "failed", flush=True)
+    sys.stdin.readline()
+    stop.set()
+    t.join(60)
+    print(json.dumps(report), flush=True)
 
 
 # -- the test --------------------------------------------------------------------------------------
@@ -354,7 +510,6 @@ def test_load_hostile_clients_while_playing(loaded_app: AppHandle, capsys: pytes
     threading.excepthook = lambda a: errors.threads.append(f"{a.thread.name if a.thread else '?'}: {a.exc_type.__name__}: {a.exc_value}")
     old_stderr = sys.stderr
     sys.stderr = _Tee(old_stderr, errors.stderr)
-    stop = threading.Event()
     observers: list[LeanClient] = []
     pages: Pages | None = None
     try:
@@ -367,10 +522,8 @@ def test_load_hostile_clients_while_playing(loaded_app: AppHandle, capsys: pytes
             except ImportError:
                 use_chromium = False
         if use_chromium:
-            pages = Pages(app, PAGES, stop)
-            pages.start()
-            assert pages.ready.wait(120), "the Chromium pages did not load"
-            assert pages.error is None, pages.error
+            pages = Pages(app, PAGES)
+            assert pages.wait_ready(180), pages.error
         loop.submit(SetPlaying(playing=True))
         assert loop.wait_for(lambda s: s.playing and s.frames > 10, timeout=30) is not None
         time.sleep(1.0)
@@ -414,11 +567,10 @@ def test_load_hostile_clients_while_playing(loaded_app: AppHandle, capsys: pytes
         hz = (loop.snapshot().frames - f0) / elapsed
         ts = np.array(sorted(t for t in stamps if t >= t0))
         gaps = np.diff(ts) if ts.size > 1 else np.array([0.0])
-        stop.set()
         for s in senders:
             s.join(timeout=60)
         if pages is not None:
-            pages.join(timeout=60)
+            pages.stop(timeout=90)
         # Settle, then compare every view with the server.
         loop.submit(SetPlaying(playing=False))
         assert loop.wait_for(lambda s: not s.playing, timeout=10) is not None
@@ -442,7 +594,8 @@ def test_load_hostile_clients_while_playing(loaded_app: AppHandle, capsys: pytes
                           if not np.allclose(np.asarray(app.scene.target_gizmos[i].position)[:2], t[:2])]
         assert len(app.scene.target_gizmos) == len(snap.targets)
     finally:
-        stop.set()
+        if pages is not None and pages.proc.poll() is None:
+            pages.stop(timeout=30)
         sys.stderr = old_stderr
         threading.excepthook = old_hook
         logging.getLogger().removeHandler(handler)
@@ -453,7 +606,8 @@ def test_load_hostile_clients_while_playing(loaded_app: AppHandle, capsys: pytes
     figures = (
         f"load: {elapsed:.1f} s, {THREADS} programmatic clients ({sum(s.connects for s in senders)} connections, "
         f"{sum(s.mid_drag_disconnects for s in senders)} mid-drag disconnects, {updates} hostile updates), "
-        f"{pages.loaded if pages else 0} Chromium pages ({pages.actions if pages else 0} actions, "
+        f"{pages.loaded if pages else 0} Chromium pages ({pages.fuzz_updates if pages else 0} hostile updates from "
+        f"their own clients, {pages.actions if pages else 0} UI actions, "
         f"{pages.reloads if pages else 0} mid-drag reloads, {len(pages.page_errors) if pages else 0} page errors); "
         f"loop {hz:.1f} Hz (min 1-s window {min(rates) if rates else float('nan'):.1f} Hz, frame gap p99 "
         f"{1e3 * np.percentile(gaps, 99):.0f} ms, median {1e3 * np.median(gaps):.0f} ms, max {1e3 * gaps.max():.0f} ms); "
@@ -470,11 +624,12 @@ def test_load_hostile_clients_while_playing(loaded_app: AppHandle, capsys: pytes
     assert not unexpected, unexpected[:10]
     assert not mismatches, mismatches[:10]
     assert updates > 100 * THREADS * min(SECONDS, 10) / 10
+    assert pages is None or pages.fuzz_updates > 10 * PAGES * min(SECONDS, 10), figures  # the pages fuzzed too
     # Frames include wake-ups for requests, so the average alone overstates the render
-    # cadence: the median gap between frames must be <= 40 ms too. The slowest 1-s window
-    # and the p99 / max gaps are reported (on a loaded 2-core machine they dip below 25 Hz
-    # when several tabs connect at once: each new tab is sent the whole scene).
+    # cadence: the median gap between frames must be <= 40 ms too, and every 1-s window must
+    # keep 25 Hz (the load generators run at a lower priority, see _lower_priority).
     assert hz >= MIN_HZ and np.median(gaps) <= 1.0 / MIN_HZ, figures
+    assert rates and min(rates) >= MIN_HZ, figures
     assert rss1 - rss0 <= MAX_RSS_GROWTH_MB, figures
 
 
@@ -492,6 +647,17 @@ def test_soak_short() -> None:
     assert report["ok"], report["failures"]
     assert report["samples"] >= 8 and report["requests"] > 100
     assert report["max_buffer"] <= 6000 and report["max_trail_chunks"] <= 30
+
+
+def test_server_fixes_the_mmap_threshold_on_glibc() -> None:
+    """The allocator setting behind the memory figures (app._memory) takes effect here."""
+    import platform
+
+    from app._memory import fix_mmap_threshold
+
+    if not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"):
+        pytest.skip("glibc only")
+    assert fix_mmap_threshold() is True and fix_mmap_threshold() is True  # once per process, then cached
 
 
 def test_non_loopback_host_warns_about_missing_authentication(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -526,6 +692,46 @@ def test_int_slider_overflow_does_not_disconnect_other_tabs(loaded_app: AppHandl
                 break
         time.sleep(0.5)
         assert not victim.closed, f"the other tab was disconnected after {i + 1} updates"
+
+
+def _seen(client: LeanClient, handle: Any) -> Any:
+    with client._lock:  # noqa: SLF001
+        return client.values.get(handle._impl.uuid)  # noqa: SLF001
+
+
+def test_a_relayed_value_the_server_never_handled_is_corrected(loaded_app: AppHandle) -> None:
+    """A tab sends a value and is gone before viser runs the callback: viser stored and
+    relayed it, and no request reached the app. The loop's audit puts the loop's value back
+    on the server and in every tab."""
+    from app.state import _AUDIT_S
+
+    app = loaded_app
+    handle = app.panel.params["k_max"]
+    want = handle.value
+    with LeanClient(app.port) as tab:
+        assert _wait_until(lambda: _seen(tab, handle) == want or _seen(tab, handle) is None)
+        impl = handle._impl  # noqa: SLF001 - what viser's update handler does, minus the callback
+        impl.value = -5982.0
+        impl.sync_cb(-1, {"value": -5982.0})
+        assert _wait_until(lambda: _seen(tab, handle) == -5982.0, timeout=5)
+        assert _wait_until(lambda: handle.value == want and _seen(tab, handle) == want, timeout=3 * _AUDIT_S + 5)
+
+
+def test_a_stale_value_in_the_tabs_is_resent_after_the_sliders_settle(loaded_app: AppHandle) -> None:
+    """The relay of a tab's value can land after the server's write-back (viser relays on
+    its event-loop thread, the app writes from its own): the server then holds the right
+    value and the tabs the relayed one. The re-sync after sliders settle re-sends it."""
+    from app.state import SetParam
+
+    app = loaded_app
+    handle = app.panel.params["k_max"]
+    want = handle.value
+    with LeanClient(app.port) as tab:
+        handle._impl.sync_cb(-1, {"value": -5982.0})  # noqa: SLF001 - the late relay alone
+        assert _wait_until(lambda: _seen(tab, handle) == -5982.0, timeout=5)
+        assert handle.value == want and not app.panel.differs(app.loop.snapshot().config, app.loop.snapshot().solver)
+        app.loop.submit(SetParam(name="k_max", value=want))  # a slider step, accepted as is
+        assert _wait_until(lambda: _seen(tab, handle) == want, timeout=5)
 
 
 def test_gizmo_update_for_a_removed_target_is_ignored(loaded_app: AppHandle, caplog: pytest.LogCaptureFixture) -> None:
@@ -576,9 +782,11 @@ def test_stale_gizmo_pose_after_remove_and_add_keeps_gizmo_and_target_equal(load
     assert np.allclose(gizmo, snap.targets[1][:2]), (gizmo, snap.targets[1])
 
 
-if __name__ == "__main__":  # a sender process (see Sender)
+if __name__ == "__main__":  # a sender process (see Sender) or the Chromium pages (see Pages)
     import json as _json
 
     if len(sys.argv) == 6 and sys.argv[1] == "--sender":
         _counts = _sender_loop(int(sys.argv[2]), _json.loads(sys.argv[5]), int(sys.argv[3]), float(sys.argv[4]))
         print(_json.dumps(_counts))
+    elif len(sys.argv) == 5 and sys.argv[1] == "--pages":
+        _pages_main(sys.argv[2], int(sys.argv[3]), _json.loads(sys.argv[4]))
