@@ -102,7 +102,10 @@ class _Trail:
         self._dirty = False
         while True:
             pts = self._points[: self._chunk + 1]
-            name = f"/trail/{self._serial}"
+            # Names from a ring: viser keeps a removed node's tombstone for late-joining tabs
+            # until the name is used again, so ever-new names would pile up without bound.
+            # max_chunks frozen + the open chunk + 1 spare: a name is free when reused.
+            name = f"/trail/{self._serial % (self._max_chunks + 2)}"
             self._current = self._scene.add_line_segments(
                 name, path_segments(np.array(pts), _TRAIL_Z), _TRAIL_BLUE, thickness=0.02
             )

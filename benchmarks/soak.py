@@ -12,8 +12,9 @@ Every second it samples, from the running app (in this process):
 * the process RSS (``/proc/self/status`` VmRSS).
 
 Pass: every buffer within its bound at every sample; scene nodes and persistent messages
-bounded (no growth beyond the worst warm-up level plus the nodes of the maximum number of
-targets); RSS growth from the end of the warm-up (first 20 %, at least 3 s) to the end
+bounded (no growth beyond the worst warm-up level plus what the maximum number of targets
+and a full trail add; removal tombstones are counted apart: at most one per trail chunk
+name, the trail's names being a ring); RSS growth from the end of the warm-up (first 20 %, at least 3 s) to the end
 <= ``--max-growth-mb`` (default 20).
 
 Usage::
@@ -58,6 +59,7 @@ def sample(handle: Any) -> dict[str, Any]:
     loop, scene, server = handle.loop, handle.scene, handle.server
     trail = scene.trail
     plots = handle.plots
+    kept = list(server._websock_server._broadcast_buffer.message_from_id.values())  # noqa: SLF001
     return {
         "t": time.perf_counter(),
         "rss_mb": rss_mb(),
@@ -68,11 +70,16 @@ def sample(handle: Any) -> dict[str, Any]:
         "trail_chunks": len(trail._frozen),  # noqa: SLF001
         "trail_chunks_max": trail._max_chunks,  # noqa: SLF001
         "trail_points": len(trail._points),  # noqa: SLF001
-        "trail_points_max": trail._chunk + 1,  # noqa: SLF001
+        # The open chunk plus the samples appended since the last render: trail renders run
+        # at 10 Hz, at most 100 samples apart (10x speed at T = 0.01 s), fewer than a chunk.
+        "trail_points_max": 2 * trail._chunk + 1,  # noqa: SLF001
         "history": max(len(loop.frame_times), len(loop.preview_latencies), len(loop.preview_compute_times)),
         "history_max": 500,
         "scene_nodes": len(server.scene._handle_from_node_name),  # noqa: SLF001
-        "persistent_messages": len(server._websock_server._broadcast_buffer.message_from_id),  # noqa: SLF001
+        "persistent_messages": len(kept),
+        "tombstones": sum(1 for m in kept if type(m).__name__ == "RemoveSceneNodeMessage"),
+        "trail_tombstones": sum(1 for m in kept if type(m).__name__ == "RemoveSceneNodeMessage"
+                                and str(getattr(m, "name", "")).startswith("/trail/")),
         "targets": len(loop.snapshot().targets),
         "frames": loop.snapshot().frames,
         "playing": loop.snapshot().playing,
@@ -136,16 +143,23 @@ def run(seconds: float, *, seed: int = 0, solver: str = "constant", rate: float 
         peak_nodes = peak_msgs = 0
     else:
         base, end = samples[warm - 1], samples[-1]
-        # Each target beyond the warm-up's adds a gizmo with its children (marker, footprint, label).
+        # Allowed beyond the warm-up's peak: each target adds a gizmo with its children
+        # (marker, footprint, label), and the trail may still be filling its ring of chunk
+        # names (a node each, and per name its creation, visibility and removal messages).
         per_target = 4
-        extra = per_target * MAX_TARGETS
+        ring = samples[0]["trail_chunks_max"] + 2
+        extra = per_target * MAX_TARGETS + ring
+        extra_msgs = 4 * per_target * MAX_TARGETS + 2 * ring
+        worst_tombs = max(s["trail_tombstones"] for s in samples)
+        if worst_tombs > ring:
+            failures.append(f"{worst_tombs} removed trail chunks are kept for late tabs (> {ring} names)")
         peak_nodes = max(s["scene_nodes"] for s in samples[:warm])
-        peak_msgs = max(s["persistent_messages"] for s in samples[:warm])
+        peak_msgs = max(s["persistent_messages"] - s["tombstones"] for s in samples[:warm])
         later_nodes = max(s["scene_nodes"] for s in samples[warm:])
-        later_msgs = max(s["persistent_messages"] for s in samples[warm:])
+        later_msgs = max(s["persistent_messages"] - s["tombstones"] for s in samples[warm:])
         if later_nodes > peak_nodes + extra:
             failures.append(f"scene nodes grew from {peak_nodes} to {later_nodes}")
-        if later_msgs > peak_msgs + 4 * extra:
+        if later_msgs > peak_msgs + extra_msgs:
             failures.append(f"persistent messages grew from {peak_msgs} to {later_msgs}")
         growth = end["rss_mb"] - base["rss_mb"]
         if growth > max_growth_mb:

@@ -694,3 +694,31 @@ def test_plot_buffers_are_bounded() -> None:
     d = decimate(s, 10)
     assert d.t.shape[0] <= 11 and d.t[-1] == s.t[-1]
     assert PlotSeries.empty().t.shape == (2,)
+
+
+def test_the_trail_keeps_a_bounded_scene_and_message_buffer() -> None:
+    """A long run rolls the trail over many chunks: the scene and the messages viser keeps
+    for late-joining tabs (including removal tombstones) stay bounded."""
+    import contextlib
+    import io
+
+    import viser
+
+    from app.scene import _Trail
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        trail = _Trail(server.scene, chunk=5, max_chunks=3)
+        trail.reset((0.0, 0.0, 0.0))
+        buf = server._websock_server._broadcast_buffer  # noqa: SLF001
+        counts = []
+        for i in range(400):  # 80 chunks
+            trail.append((0.01 * i, 0.0, 0.0))
+            trail.render()
+            counts.append(sum(1 for m in buf.message_from_id.values() if getattr(m, "name", "").startswith("/trail/")))
+        nodes = [n for n in server.scene._handle_from_node_name if n.startswith("/trail/")]  # noqa: SLF001
+        assert len(nodes) <= 3 + 1
+        assert max(counts[200:]) <= max(counts[:100]) and max(counts) <= 4 * (3 + 2)
+    finally:
+        server.stop()
