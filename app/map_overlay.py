@@ -35,6 +35,7 @@ import viser
 from polarmpc_core import MPCConfig
 from polarmpc_core.maps import ConvergenceMap, MapCancelled, convergence_map, map_to_rgb
 
+from ._worker import FrameGate, background_priority
 from .validate import NumberSpec
 
 __all__ = [
@@ -110,10 +111,13 @@ class MapWorker:
     Args:
         deliver: Called from the worker thread with every :class:`MapUpdate`.
         name: Thread name.
+        gate: Wait, between chunks of cells, while the loop renders a frame.
     """
 
-    def __init__(self, deliver: Callable[[MapUpdate], None], name: str = "polarmpc-map") -> None:
+    def __init__(self, deliver: Callable[[MapUpdate], None], name: str = "polarmpc-map",
+                 gate: FrameGate | None = None) -> None:
         self._deliver = deliver
+        self._gate = gate
         self._cond = threading.Condition()
         self._job: MapJob | None = None
         self._cancel = threading.Event()  # of the running job
@@ -147,6 +151,7 @@ class MapWorker:
         self._thread.join(timeout=5.0)
 
     def _run(self) -> None:
+        background_priority()
         while True:
             with self._cond:
                 while self._job is None and not self._stopped:
@@ -170,6 +175,8 @@ class MapWorker:
         total = job.resolution ** 2
 
         def progress(done: int, n: int) -> None:
+            if self._gate is not None:
+                self._gate.yield_to_frame()
             now = time.perf_counter()
             if now - last[0] >= _PROGRESS_EVERY and done < n and not cancel.is_set():
                 last[0] = now

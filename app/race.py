@@ -29,7 +29,7 @@ import viser
 
 from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics
 
-from ._worker import LatestJobWorker
+from ._worker import FrameGate, LatestJobWorker
 from .geometry import Pose, path_segments, yaw_to_wxyz
 from .presets import SolverName
 from .sim import StepRecord, Stepper, build_controller, n_samples, records_to_trajectory
@@ -113,9 +113,10 @@ class BatchWorker(LatestJobWorker[BatchJob]):
         name: Thread name.
     """
 
-    def __init__(self, deliver: Callable[[BatchResult], None], name: str = "polarmpc-batch") -> None:
+    def __init__(self, deliver: Callable[[BatchResult], None], name: str = "polarmpc-batch",
+                 gate: FrameGate | None = None) -> None:
         self._deliver = deliver
-        super().__init__(name)
+        super().__init__(name, gate)
 
     def _compute(self, job: BatchJob) -> None:
         t0 = time.perf_counter()

@@ -42,7 +42,7 @@ import viser
 from polarmpc_core import MPCConfig, RunMetrics, Trajectory, compute_metrics, lower_bound, wrap_angle
 from polarmpc_core.metrics import CONV_RHO, CONV_THETA
 
-from ._worker import LatestJobWorker
+from ._worker import FrameGate, LatestJobWorker, background_priority
 from .export import config_json, export_filename, trajectory_csv, trajectory_json
 from .geometry import Pose, lerp_pose
 from .map_overlay import DURATION_SPEC, EXTENT_SPEC, HEADING_DEG_SPEC, MAP_SOLVERS, RESOLUTION_SPEC, MapJob, \
@@ -313,12 +313,14 @@ class PreviewWorker(LatestJobWorker[PreviewJob]):
     Args:
         deliver: Called (from the worker thread) with every result.
         partial_every: Seconds between partial results.
+        gate: Wait, between samples, while the loop renders a frame.
     """
 
-    def __init__(self, deliver: Callable[[PreviewResult], None], *, partial_every: float = 0.05) -> None:
+    def __init__(self, deliver: Callable[[PreviewResult], None], *, partial_every: float = 0.05,
+                 gate: FrameGate | None = None) -> None:
         self._deliver = deliver
         self._partial_every = partial_every
-        super().__init__("polarmpc-preview")
+        super().__init__("polarmpc-preview", gate)
 
     def _failed(self, job: PreviewJob, exc: Exception) -> None:
         self._deliver(PreviewResult(job.generation, np.array([job.start]), False, None, None, 0.0,
@@ -448,7 +450,7 @@ class Snapshot:
     map_solver: str = "constant"
 
 
-_MAX_EXPORT_ROWS = 100_000  # live samples kept for the trajectory export (2.8 h at T = 0.1 s)
+_MAX_EXPORT_ROWS = 50_000  # live samples kept for the trajectory export (83 min at T = 0.1 s, 7.6 MB)
 _FRAME_BUDGET = 0.6  # share of a frame the live stepping may use before it lets time lag
 _SLOW_RATE = 10.0  # Hz of plot, trail and readout updates while playing
 _SETTLE_S = 0.3  # quiet time after slider steps before the panel is re-synced from the loop
@@ -529,11 +531,13 @@ class AppLoop:
         """(file name, size) of every download sent (tests)."""
         self._snapshot_cond = threading.Condition()
         self._snapshot: Snapshot | None = None
-        self._worker = PreviewWorker(self._deliver)
+        # The workers step aside while the loop is inside a frame (see app._worker.FrameGate).
+        self._gate = FrameGate()
+        self._worker = PreviewWorker(self._deliver, gate=self._gate)
         # Race and many-starts views (app/race.py): their own workers, the same rules.
         self._race_scene = RaceScene(server)
-        self._race_worker = BatchWorker(lambda r: self._deliver_batch("race", r), "polarmpc-race")
-        self._many_worker = BatchWorker(lambda r: self._deliver_batch("many", r), "polarmpc-many")
+        self._race_worker = BatchWorker(lambda r: self._deliver_batch("race", r), "polarmpc-race", self._gate)
+        self._many_worker = BatchWorker(lambda r: self._deliver_batch("many", r), "polarmpc-many", self._gate)
         self._batch_results: list[tuple[str, BatchResult]] = []
         self._race_keys: tuple[str, ...] | None = None
         self._race_labels: tuple[str, ...] = ()
@@ -550,7 +554,7 @@ class AppLoop:
         self._many_result: BatchResult | None = None
         # Convergence map (app/map_overlay.py).
         self._map_overlay = MapOverlay(server)
-        self._map_worker = MapWorker(self._deliver_map)
+        self._map_worker = MapWorker(self._deliver_map, gate=self._gate)
         self._map_updates: list[MapUpdate] = []
         self._map_opts = SetMapOptions(show=False)
         self._map_gen = 0
@@ -646,7 +650,8 @@ class AppLoop:
                 break
             now = _now()
             was_playing = self._playing
-            self._guarded(lambda: self._iteration(now, now - last_tick if was_playing else 0.0))
+            with self._gate.frame():
+                self._guarded(lambda: self._iteration(now, now - last_tick if was_playing else 0.0))
             last_tick = now
             if self._animating():
                 if now >= next_frame:
@@ -1285,6 +1290,7 @@ class AppLoop:
             kind, origin = r.kind, r.origin
 
             def work() -> None:  # off the loop: a recording takes a second or two
+                background_priority()
                 try:
                     rec = record_trajectories(trajs, labels)
                     data = rec.data if kind == "viser" else rec.html().encode("utf-8")
