@@ -150,7 +150,7 @@ class SceneView:
         # Small arrows just above the chassis top (z = 0.11): the horizon of N T is often
         # shorter than the robot, so ghosts on the ground would hide under it.
         self._ghost_mesh = _arrow_mesh(0.09, 0.07, _GHOST_Z)
-        self._ghost_path: viser.SceneNodeHandle | None = None
+        self._ghost_path: viser.LineSegmentsHandle | None = None
         self._ghosts: viser.BatchedMeshHandle | None = None
         self._ghost_count = -1
         self.trail = _Trail(s)
@@ -217,9 +217,17 @@ class SceneView:
             if self._ghost_path is not None:
                 self._ghost_path.visible = False
             return
-        self._ghost_path = self._server.scene.add_line_segments(
-            "/ghosts_path", path_segments(np.asarray(poses), _GHOST_Z - 0.002), _GHOST_ORANGE, thickness=0.01
-        )
+        segments = path_segments(np.asarray(poses), _GHOST_Z - 0.002)
+        if self._ghost_path is None or self._ghost_path.points.shape != segments.shape:
+            # The segment count changed (N was tuned): re-create the node with matching colours.
+            self._ghost_path = self._server.scene.add_line_segments(
+                "/ghosts_path", segments, _GHOST_ORANGE, thickness=0.01
+            )
+        else:
+            # Updated in place every frame: re-adding it cost a full node (and its type
+            # hints) per frame.
+            self._ghost_path.points = segments
+            self._ghost_path.visible = True
         p = np.asarray(poses, dtype=float)[1:]
         pos = np.zeros((p.shape[0], 3), dtype=np.float32)
         pos[:, :2] = p[:, :2]

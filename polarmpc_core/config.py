@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import weakref
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
@@ -91,7 +92,15 @@ def _check_int(name: str, value: Any) -> int:
     return int(value)
 
 
+#: Weight matrices this module validated and froze, by (id, size, definite): ``replace()`` of
+#: another field hands them back unchanged, and re-checking them (an eigendecomposition) was
+#: most of the cost of a slider step in the app.
+_CHECKED: weakref.WeakValueDictionary[tuple[int, int, bool], np.ndarray] = weakref.WeakValueDictionary()
+
+
 def _as_weight(name: str, value: Any, n: int, definite: bool) -> np.ndarray:
+    if isinstance(value, np.ndarray) and not value.flags.writeable and _CHECKED.get((id(value), n, definite)) is value:
+        return value
     kind = "positive definite" if definite else "positive semidefinite"
     what = f"{name} must be a symmetric {kind} {n}x{n} matrix or a length-{n} diagonal"
     try:
@@ -116,6 +125,7 @@ def _as_weight(name: str, value: Any, n: int, definite: bool) -> np.ndarray:
     if not definite and lam.min() < -1e-12 * scale:
         raise ValueError(f"{what}; its smallest eigenvalue is {lam.min():g}")
     arr.setflags(write=False)
+    _CHECKED[(id(arr), n, definite)] = arr
     return arr
 
 
