@@ -25,7 +25,8 @@ import viser
 from polarmpc_core import MPCConfig
 from polarmpc_core.scenarios import MAX_FILE_BYTES
 
-from ._memory import fix_mmap_threshold
+from ._memory import fix_mmap_threshold, freeze_startup_objects, limit_arenas
+from ._viser_guard import guard_message_events
 from .geometry import Pose
 from .panel import ControlPanel
 from .plots import LivePlots
@@ -194,6 +195,7 @@ def start(
         say(f"WARNING: polarmpc app is listening on {host} (not loopback). It has no authentication: "
             f"anyone who can reach this machine on that port can view and control it.")
     fix_mmap_threshold()  # tabs connecting all day must not creep the heap (see app._memory)
+    limit_arenas()
     chosen = find_free_port(host, port)
     if chosen != port:
         say(f"polarmpc app: port {port} is busy; using port {chosen} instead.")
@@ -205,6 +207,7 @@ def start(
         if chosen not in (0, actual):
             say(f"polarmpc app: port {chosen} was taken meanwhile; using port {actual} instead.")
         server.gui.configure_theme(show_share_button=False, control_width="large")
+        guard_message_events(server)  # viser's event set from the loop thread (see app._viser_guard)
         presets = load_presets(presets_dir)
         late = _LateSubmit()
         panel = ControlPanel(server, late, presets, (config, solver))
@@ -214,6 +217,7 @@ def start(
                        targets=targets, preview_duration=preview_duration, frame_rate=frame_rate)
         late.connect(loop.submit)
         loop.start()
+        freeze_startup_objects()  # short full GC passes under load (see app._memory)
     except BaseException:
         server.stop()
         raise
