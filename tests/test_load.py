@@ -33,6 +33,7 @@ override).
 
 from __future__ import annotations
 
+import contextlib
 import io
 import logging
 import math
@@ -232,6 +233,9 @@ def _sender_loop(port: int, spec: dict[str, Any], seed: int, seconds: float) -> 
     return counts
 
 
+LOW_NICE = 10
+
+
 def _lower_priority() -> None:
     """Run a load generator at a lower CPU priority than the server under test.
 
@@ -239,7 +243,46 @@ def _lower_priority() -> None:
     other cores or machines. Without this the loop-rate figure measures the scheduler's
     fairness towards a dozen busy processes rather than the server.
     """
-    os.nice(10)
+    os.nice(LOW_NICE)
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(d))
+    out, todo = [], [root]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _keep_browsers_low(stop: threading.Event) -> None:
+    """Hold Chromium at the load generators' priority (Linux; best effort, every 0.5 s).
+
+    ``nice`` is inherited, but Chromium undoes it: Playwright starts the browser in a new
+    session, which under ``CONFIG_SCHED_AUTOGROUP`` is a scheduling group of its own that
+    competes with the server's group as an equal whatever its members' nice values, and
+    Chromium (as root) raises its GPU process to nice -8 and re-prioritises renderers as
+    pages load. Measured without this: Chromium's group took about half the two cores and
+    the server's threads waited on the run queue longer than they ran.
+    """
+    while not stop.is_set():
+        for pid in _descendants(os.getpid()):
+            with contextlib.suppress(OSError):  # the autogroup's nice: one write per session
+                Path(f"/proc/{pid}/autogroup").write_text(str(LOW_NICE))
+            with contextlib.suppress(OSError):
+                for tid in os.listdir(f"/proc/{pid}/task"):
+                    with contextlib.suppress(OSError):
+                        if os.getpriority(os.PRIO_PROCESS, int(tid)) < LOW_NICE:
+                            os.setpriority(os.PRIO_PROCESS, int(tid), LOW_NICE)
+        stop.wait(0.5)
 
 
 class Sender:
@@ -466,6 +509,8 @@ def _pages_main(url: str, n: int, spec: dict[str, Any]) -> None:
 
     t = threading.Thread(target=drive, daemon=True)
     t.start()
+    if sys.platform.startswith("linux"):
+        threading.Thread(target=_keep_browsers_low, args=(stop,), daemon=True).start()
     ready.wait(180)
     print("ready" if report["error"] is None else "failed", flush=True)
     sys.stdin.readline()
@@ -653,14 +698,117 @@ def test_soak_short() -> None:
 
 
 def test_server_fixes_the_mmap_threshold_on_glibc() -> None:
-    """The allocator setting behind the memory figures (app._memory) takes effect here."""
+    """The allocator settings behind the memory figures (app._memory) take effect here."""
     import platform
 
-    from app._memory import fix_mmap_threshold
+    from app._memory import fix_mmap_threshold, limit_arenas
 
     if not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"):
         pytest.skip("glibc only")
     assert fix_mmap_threshold() is True and fix_mmap_threshold() is True  # once per process, then cached
+    assert limit_arenas() is True and limit_arenas() is True
+
+
+def test_the_server_freezes_its_start_up_objects(loaded_app: AppHandle) -> None:
+    """Full GC passes skip what lived at start-up (app._memory.freeze_startup_objects)."""
+    import gc
+
+    assert gc.get_freeze_count() > 10_000
+
+
+def test_an_event_set_from_another_thread_survives_waiters_leaving_meanwhile() -> None:
+    """viser sets an asyncio.Event from the loop thread while its event loop adds and removes
+    waiters (app._viser_guard): a waiter removed in the middle of ``set`` must not raise."""
+    import asyncio
+
+    from app._viser_guard import guard_event
+
+    class Leaving:  # a waiter whose check lets another waiter leave, as a thread switch can
+        def __init__(self, event: asyncio.Event, other: Any) -> None:
+            self.event, self.other = event, other
+
+        def done(self) -> bool:
+            if self.other in self.event._waiters:  # type: ignore[attr-defined]
+                self.event._waiters.remove(self.other)  # type: ignore[attr-defined]
+            return True
+
+    def event_with_waiters() -> asyncio.Event:
+        ev = asyncio.Event()
+        other = Leaving(ev, None)
+        ev._waiters.extend([Leaving(ev, other), other])  # type: ignore[attr-defined]
+        return ev
+
+    with pytest.raises(RuntimeError, match="mutated during iteration"):
+        event_with_waiters().set()  # what viser 1.1 does unguarded
+    ev = event_with_waiters()
+    assert guard_event(ev) and guard_event(ev)
+    ev.set()
+    assert ev.is_set() and len(ev._waiters) == 1  # type: ignore[attr-defined]
+
+
+def test_the_server_guards_the_broadcast_and_every_tab_buffer(loaded_app: AppHandle) -> None:
+    from app._viser_guard import SnapshotDeque
+
+    server = loaded_app.server
+    assert isinstance(server._websock_server.get_message_buffer().message_event._waiters, SnapshotDeque)
+    with LeanClient(loaded_app.port):
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            events = [c._websock_connection.get_message_buffer().message_event for c in server.get_clients().values()]
+            if events and all(isinstance(e._waiters, SnapshotDeque) for e in events):
+                break
+            time.sleep(0.05)
+        assert events and all(isinstance(e._waiters, SnapshotDeque) for e in events)
+
+
+def test_background_workers_step_aside_for_a_frame() -> None:
+    """While the loop is inside a frame, a worker waits at its next sample (app._worker)."""
+    from app._worker import FrameGate, LatestJobWorker, background_priority
+
+    gate = FrameGate()
+    samples: list[float] = []
+
+    class Counter(LatestJobWorker[Any]):
+        def _compute(self, job: Any) -> None:
+            while not self._stale(job.generation):
+                samples.append(time.perf_counter())
+
+    @dataclass(frozen=True)
+    class Job:
+        generation: int
+
+    worker = Counter("test-worker", gate)
+    try:
+        worker.submit(Job(1))
+        deadline = time.monotonic() + 5
+        while len(samples) < 100 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(samples) >= 100  # it runs freely outside frames
+        with gate.frame():
+            time.sleep(0.02)  # let the worker reach its next sample
+            n = len(samples)
+            time.sleep(0.03)
+            during = len(samples) - n
+        assert during <= 1  # at most the sample that had passed the gate as the frame began
+        time.sleep(0.03)
+        n = len(samples)
+        with gate.frame():  # a stuck frame holds a worker back for MAX_YIELD_S only
+            time.sleep(0.3)
+        assert len(samples) - n >= 2
+    finally:
+        worker.stop()
+    if sys.platform.startswith("linux"):
+        result: list[tuple[bool, int]] = []
+
+        def lowered() -> None:
+            before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            ok = background_priority(3)
+            result.append((ok, os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) - before))
+
+        t = threading.Thread(target=lowered)
+        t.start()
+        t.join()
+        assert result[0][0] and result[0][1] == min(3, 19 - os.getpriority(os.PRIO_PROCESS, 0))
 
 
 def test_non_loopback_host_warns_about_missing_authentication(monkeypatch: pytest.MonkeyPatch) -> None:
