@@ -273,10 +273,14 @@ def _keep_browsers_low(stop: threading.Event) -> None:
     pages load. Measured without this: Chromium's group took about half the two cores and
     the server's threads waited on the run queue longer than they ran.
     """
+    own_session = os.getsid(0)
     while not stop.is_set():
         for pid in _descendants(os.getpid()):
             with contextlib.suppress(OSError):  # the autogroup's nice: one write per session
-                Path(f"/proc/{pid}/autogroup").write_text(str(LOW_NICE))
+                # Not our own session's (Playwright's driver is in it): that group holds
+                # the server too, and lowering it would cancel the whole point.
+                if os.getsid(pid) != own_session:
+                    Path(f"/proc/{pid}/autogroup").write_text(str(LOW_NICE))
             with contextlib.suppress(OSError):
                 for tid in os.listdir(f"/proc/{pid}/task"):
                     with contextlib.suppress(OSError):
