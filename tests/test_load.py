@@ -6,7 +6,8 @@ slider, number, dropdown and gizmo updates, and connect and disconnect mid-drag;
 Chromium pages (when ``/usr/bin/chromium`` and Playwright are present) load the app, send
 the same kind of hostile updates through their own viser client (``_PAGE_FUZZER``), press
 slider keys, drag the target gizmo and reload mid-drag. Senders and pages run in their own
-processes, at a lower CPU priority than the server (``_lower_priority``).
+processes, at a lower CPU priority than the server (``_lower_priority``; Chromium's own
+scheduling group and threads too, ``_keep_browsers_low``).
 
 Pass criteria:
 
